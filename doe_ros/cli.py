@@ -1,0 +1,43 @@
+"""The `doe-ros` command: a thin argparse front over the layers below.
+
+Each sub-command lives in its own module exposing `add_arguments(parser)` and `run(args) -> int`; this
+file only maps names to modules (imported lazily, so `doe-ros info` does not import torch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from doe_ros.errors import UserError
+
+# name -> (module implementing it, one-line help). Keep in step with DESIGN.md "The doe-ros command".
+COMMANDS: dict[str, tuple[str, str]] = {
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="doe-ros", description="Doe-1 driving world model tools.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (module_name, help_text) in COMMANDS.items():
+        module = importlib.import_module(module_name)
+        cmd = sub.add_parser(name, help=help_text, description=(module.__doc__ or help_text).strip())
+        module.add_arguments(cmd)
+        cmd.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except UserError as err:
+        print(f"doe-ros {args.command}: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

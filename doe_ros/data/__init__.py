@@ -1,0 +1,1 @@
+"""Data: the sample schema, dataset shards, nuScenes/OmniDrive loader, bag <-> episode."""

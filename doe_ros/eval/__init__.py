@@ -1,0 +1,1 @@
+"""Evaluation: metrics, dataset evaluation, rosbag replay, closed loop, reports."""

@@ -1,0 +1,1 @@
+"""ROS 2 layer: DriveSession, nodes, bringup, bag play/record/echo/info, message conversion (rclpy)."""

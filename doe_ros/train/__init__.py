@@ -1,0 +1,1 @@
+"""Training loops for the image tokenizer and the world model (torchrun/DDP)."""
