@@ -1,0 +1,65 @@
+"""Description fact accuracy: compare facts parsed from a generated description with the ground-truth facts.
+
+The narrator (doe_ros/world/narrator.py, `parse_facts(text)`) turns text into a dict; this module only
+compares dicts. A fact is scored on a sample when the GT has it (key present, not None); a generated dict
+that lacks it counts as wrong. Distances and speeds count as right within a tolerance, the rest must match.
+This is our own metric for the built-in world (no published convention to follow).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+
+@dataclass(frozen=True)
+class FactSpec:
+    """One fact: its key in the dicts, and an absolute tolerance (None = exact match)."""
+
+    key: str
+    tolerance: float | None = None
+
+
+DEFAULT_FACTS = (
+    FactSpec("lane_index"),
+    FactSpec("lead_present"),
+    FactSpec("lead_distance", tolerance=2.0),    # metres
+    FactSpec("lead_rel_speed", tolerance=1.0),   # m/s
+    FactSpec("action"),
+)
+
+
+def _matches(pred, gt, spec: FactSpec) -> bool:
+    """Whether a generated value equals the GT (or lies within the spec's tolerance)."""
+    if pred is None:
+        return False
+    if spec.tolerance is None:
+        return pred == gt
+    try:
+        pred, gt = float(pred), float(gt)
+    except (TypeError, ValueError):
+        return False
+    return math.isfinite(pred) and abs(pred - gt) <= spec.tolerance
+
+
+def fact_accuracy(predicted: Sequence[dict], truth: Sequence[dict],
+                  specs: Sequence[FactSpec] = DEFAULT_FACTS) -> dict:
+    """Per-fact accuracy, `overall` (all compared facts pooled) and counts; NaN for a fact never in the GT."""
+    if len(predicted) != len(truth):
+        raise ValueError(f"need one predicted dict per GT dict, got {len(predicted)} and {len(truth)}")
+    out: dict = {"num_samples": len(truth), "per_fact": {}}
+    right_total = compared_total = 0
+    for spec in specs:
+        compared = right = 0
+        for pred, gt in zip(predicted, truth):
+            if gt.get(spec.key) is None:
+                continue
+            compared += 1
+            right += _matches(pred.get(spec.key), gt[spec.key], spec)
+        out["per_fact"][spec.key] = {"accuracy": right / compared if compared else math.nan,
+                                     "right": right, "compared": compared}
+        right_total += right
+        compared_total += compared
+    out["overall"] = right_total / compared_total if compared_total else math.nan
+    return out

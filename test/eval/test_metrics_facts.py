@@ -1,0 +1,39 @@
+"""Description fact accuracy: exact facts, toleranced distance/speed, missing facts, overall pooling."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from doe_ros.eval.metrics.facts import FactSpec, fact_accuracy
+
+
+def test_fact_accuracy_by_hand():
+    truth = [
+        {"lane_index": 1, "lead_present": True, "lead_distance": 20.0, "lead_rel_speed": -2.0, "action": "keep"},
+        {"lane_index": 0, "lead_present": False, "lead_distance": None, "lead_rel_speed": None, "action": "left"},
+    ]
+    predicted = [
+        # lane right, lead right, distance off by 1.9 (within 2 m), speed off by 1.5 (outside 1 m/s), action right
+        {"lane_index": 1, "lead_present": True, "lead_distance": 21.9, "lead_rel_speed": -0.5, "action": "keep"},
+        # lane wrong, lead right, action missing (counts as wrong); distance/speed not in the GT -> not scored
+        {"lane_index": 2, "lead_present": False, "lead_distance": 35.0},
+    ]
+    r = fact_accuracy(predicted, truth)
+    f = r["per_fact"]
+    assert f["lane_index"]["accuracy"] == 0.5 and f["lead_present"]["accuracy"] == 1.0
+    assert (f["lead_distance"]["right"], f["lead_distance"]["compared"]) == (1, 1)
+    assert (f["lead_rel_speed"]["right"], f["lead_rel_speed"]["compared"]) == (0, 1)
+    assert f["action"]["accuracy"] == 0.5
+    # Pooled: right 1 + 2 + 1 + 0 + 1 = 5 of compared 2 + 2 + 1 + 1 + 2 = 8.
+    assert r["overall"] == pytest.approx(5 / 8) and r["num_samples"] == 2
+
+
+def test_custom_specs_and_edge_cases():
+    r = fact_accuracy([{"gap": "12"}], [{"gap": 10.0}], specs=[FactSpec("gap", tolerance=2.0), FactSpec("x")])
+    assert r["per_fact"]["gap"]["accuracy"] == 1.0       # numeric strings are parsed, |12 - 10| <= 2
+    assert math.isnan(r["per_fact"]["x"]["accuracy"])    # never in the GT
+    assert fact_accuracy([{"gap": "far"}], [{"gap": 10.0}], specs=[FactSpec("gap", 2.0)])["overall"] == 0.0
+    with pytest.raises(ValueError):
+        fact_accuracy([{}], [])
