@@ -14,6 +14,10 @@ from doe_ros.errors import UserError
 
 # name -> (module implementing it, one-line help). Keep in step with DESIGN.md "The doe-ros command".
 COMMANDS: dict[str, tuple[str, str]] = {
+    "play": ("doe_ros.ros.bag_play", "play a bag: publish its messages with the recorded timing and QoS"),
+    "record": ("doe_ros.ros.bag_record", "record topics into a new bag (MCAP or sqlite3)"),
+    "echo": ("doe_ros.ros.topic_echo", "print the messages of a topic as YAML"),
+    "info": ("doe_ros.ros.bag_info", "show what a bag holds: storage, duration, topics, counts, QoS"),
 }
 
 

@@ -1,0 +1,178 @@
+"""Open and inspect rosbag2 bags (MCAP or sqlite3) with rosbags, with one clear error per bad input.
+
+No rclpy here: play, info and the data layer's readers can all share it. Every problem a user can cause
+(missing path, a folder that is not a bag, a truncated file, an unsupported storage) is a `UserError`
+naming the bag and what was expected.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from rosbags.interfaces import Connection, ConnectionExtRosbag2, Qos, QosHistory
+from rosbags.rosbag2 import Reader
+from rosbags.rosbag2.errors import ReaderError
+
+from doe_ros.errors import UserError
+
+EXPECTED = "a rosbag2 folder with metadata.yaml (MCAP or sqlite3), or a .mcap/.db3 file"
+
+
+@dataclass(frozen=True)
+class TopicSummary:
+    """One topic of a bag, as `ros2 bag info` lists it."""
+
+    name: str
+    msgtype: str
+    count: int
+    serialization_format: str
+    qos: tuple[Qos, ...]
+
+
+@dataclass(frozen=True)
+class BagSummary:
+    """What a bag holds: storage, files, time range (ns) and topics."""
+
+    path: Path
+    storage: str
+    files: tuple[tuple[Path, int], ...]  # (file, size in bytes)
+    start_ns: int
+    end_ns: int  # last message stamp (inclusive)
+    message_count: int
+    topics: tuple[TopicSummary, ...]
+
+    @property
+    def size_bytes(self) -> int:
+        return sum(size for _, size in self.files)
+
+    @property
+    def duration_ns(self) -> int:
+        return max(0, self.end_ns - self.start_ns) if self.message_count else 0
+
+
+@dataclass(frozen=True)
+class BagMessage:
+    """One recorded message: topic, type, log time (ns) and its serialized CDR bytes."""
+
+    topic: str
+    msgtype: str
+    timestamp: int
+    data: bytes
+    connection: Connection
+
+
+def describe_qos(qos: Qos) -> str:
+    """One short line for people, e.g. 'reliable, volatile, keep_last(10)'."""
+    history = qos.history.name.lower()
+    if qos.history == QosHistory.KEEP_LAST:
+        history += f"({qos.depth})"
+    return f"{qos.reliability.name.lower()}, {qos.durability.name.lower()}, {history}"
+
+
+def _check_path(path: Path) -> None:
+    if not path.exists():
+        raise UserError(f"bag {str(path)!r} does not exist; expected {EXPECTED}")
+    if path.is_dir() and not (path / "metadata.yaml").is_file():
+        raise UserError(f"{str(path)!r} is not a rosbag2 bag: it has no metadata.yaml; expected {EXPECTED}")
+    if path.is_file() and path.suffix not in (".mcap", ".db3"):
+        raise UserError(f"{str(path)!r} is not a bag file: unknown suffix {path.suffix!r}; expected {EXPECTED}")
+
+
+def _reader_error(path: Path, err: Exception) -> UserError:
+    text = str(err).replace("; please report issue", "").rstrip(".")
+    if text.startswith("Storage plugin"):
+        return UserError(f"cannot read bag {str(path)!r}: {text}; expected storage 'mcap' or 'sqlite3'")
+    if "magic" in text.lower():
+        text += " (truncated, still being written, or not an MCAP file)"
+    return UserError(f"cannot read bag {str(path)!r}: {text}; expected {EXPECTED}")
+
+
+@contextmanager
+def open_bag(path: str | Path) -> Iterator[Reader]:
+    """An open rosbags Reader for `path`; bad input raises UserError (also while reading messages)."""
+    path = Path(path)
+    _check_path(path)
+    try:
+        reader = Reader(path)
+        reader.open()
+    except (ReaderError, FileNotFoundError, PermissionError, OSError, KeyError) as err:
+        raise _reader_error(path, err) from None
+    try:
+        yield reader
+    except ReaderError as err:
+        raise _reader_error(path, err) from None
+    finally:
+        reader.close()
+
+
+def storage_of(reader: Reader) -> str:
+    """'mcap' or 'sqlite3'."""
+    path = Path(reader.path)
+    if path.is_file():
+        return "mcap" if path.suffix == ".mcap" else "sqlite3"
+    files = [f.suffix for f in path.iterdir()]
+    return "mcap" if ".mcap" in files else "sqlite3"
+
+
+def _storage_files(path: Path) -> list[Path]:
+    if path.is_file():
+        return [path]
+    return sorted(f for f in path.iterdir() if f.name.endswith((".mcap", ".db3", ".mcap.zstd", ".db3.zstd")))
+
+
+def summarize(path: str | Path) -> BagSummary:
+    """Read a bag's metadata (and validate that its storage opens) into a BagSummary."""
+    path = Path(path)
+    with open_bag(path) as reader:
+        topics = []
+        for name, info in sorted(reader.topics.items()):
+            ext = info.connections[0].ext
+            fmt = ext.serialization_format if isinstance(ext, ConnectionExtRosbag2) else "ros1"
+            qos: list[Qos] = []
+            for conn in info.connections:
+                if isinstance(conn.ext, ConnectionExtRosbag2):
+                    qos.extend(conn.ext.offered_qos_profiles)
+            msgtype = info.msgtype or ", ".join(sorted({c.msgtype for c in info.connections}))
+            topics.append(TopicSummary(name, msgtype, info.msgcount, fmt, tuple(qos)))
+        count = reader.message_count
+        return BagSummary(
+            path=path,
+            storage=storage_of(reader),
+            files=tuple((f, f.stat().st_size) for f in _storage_files(path)),
+            start_ns=reader.start_time if count else 0,
+            # rosbags' end_time is one past the last stamp
+            end_ns=reader.end_time - 1 if count else 0,
+            message_count=count,
+            topics=tuple(topics),
+        )
+
+
+def select_connections(reader: Reader, topics: Collection[str] | None) -> list[Connection]:
+    """The reader's connections on `topics` (all if None); UserError names topics the bag lacks."""
+    if topics is None:
+        return list(reader.connections)
+    known = {c.topic for c in reader.connections}
+    missing = [t for t in topics if t not in known]
+    if missing:
+        raise UserError(
+            f"bag {str(reader.path)!r} has no topic {', '.join(missing)}; it has: {', '.join(sorted(known)) or 'none'}"
+        )
+    return [c for c in reader.connections if c.topic in set(topics)]
+
+
+def read_messages(
+    bag: str | Path,
+    topics: Collection[str] | None = None,
+    start_ns: int | None = None,
+    stop_ns: int | None = None,
+) -> Iterator[BagMessage]:
+    """Messages of `bag` on `topics` (all if None) in log-time order, as raw CDR bytes."""
+    with open_bag(bag) as reader:
+        conns = select_connections(reader, topics)
+        if not conns:
+            return
+        for conn, stamp, data in reader.messages(connections=conns, start=start_ns, stop=stop_ns):
+            yield BagMessage(conn.topic, conn.msgtype, stamp, bytes(data), conn)
