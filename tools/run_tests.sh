@@ -12,7 +12,8 @@ unset ROS_LOCALHOST_ONLY                  # it would override the range above
 export ROS_LOG_DIR
 ROS_LOG_DIR=$(mktemp -d -t doe_ros_roslog.XXXXXX)
 export MPLBACKEND=Agg
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
+# Small test models run ~10x slower with 2 OpenMP threads on a shared 2-core box (thread hand-off).
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 
 shm_clean() { command -v fastdds >/dev/null 2>&1 && fastdds shm clean >/dev/null 2>&1 || true; }
 shm_clean
