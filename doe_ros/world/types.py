@@ -41,6 +41,9 @@ class QAPair:
     # counterfactual only: the queried trajectory ((k, 2) ego-frame points) and its label
     trajectory: np.ndarray | None = None
     label: str | None = None  # "safe" | "collision" | "offroad"
+    # counterfactual only: which perturbation was queried ("expert", "shift_left", "shift_right", "slower",
+    # "faster", "into_lead", "off_road"), so consumers can pick or balance them
+    probe: str | None = None
 
 
 @dataclass
