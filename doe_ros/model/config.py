@@ -1,0 +1,209 @@
+"""DoeConfig: every hyper-parameter of a DoeWorldModel, saved as the `doe` section of config.json.
+
+Presets: `builtin()` (the shipped compact model), `tiny()` (tests) and `doe1()` (the Chameleon-layout
+Doe-1 / Lumina-mGPT setting, filled from an HF folder by `DoeWorldModel.from_pretrained`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+from doe_ros.errors import UserError
+from doe_ros.model.action import ActionConfig
+from doe_ros.model.transformer import TransformerConfig
+from doe_ros.model.vocab import VocabLayout, compact_layout
+from doe_ros.model.vq import VQConfig
+
+PLAN_ENCODINGS = ("per_step", "cumulative")
+LAYOUTS = ("compact", "chameleon")
+
+
+def _from_known(cls, d: dict[str, Any], what: str):
+    """Build a flat dataclass from a dict; unknown keys are a UserError naming `what`."""
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise UserError(f"{what}: unknown key(s) {unknown}; expected a subset of {sorted(known)}")
+    return cls(**d)
+
+
+@dataclass(frozen=True)
+class Prompts:
+    """The user-turn strings of the Doe-1 conversation (Doe's dataset/prompt.json)."""
+
+    first_image: str = "Draw image in front of a vehicle."
+    next_image: str = "Draw the image of the next frame."
+    describe: str = "Summarize what the image shows."
+    action: str = "What should be the next move?"
+    plan: str = "Give the next 6 plans."
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict for config.json."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Prompts:
+        """Inverse of `to_dict`."""
+        return _from_known(cls, d, "prompts")
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """Per-modality decoding (Doe-1's configs/nusc.py intended values; temperature 0 = greedy).
+
+    Plans are always greedy. Sampling is seeded with `seed` on every call, so the same inputs give the
+    same outputs (replays stay deterministic).
+    """
+
+    describe_temperature: float = 0.3
+    describe_top_k: int = 3
+    answer_temperature: float = 0.5   # QA and action-in-words
+    answer_top_k: int = 5
+    image_temperature: float = 0.5
+    image_top_k: int = 200
+    cfg_scale: float = 3.0            # Lumina-mGPT's default guidance; 1.0 skips the unconditional branch
+    max_text_tokens: int = 96
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict for config.json."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SamplingConfig:
+        """Inverse of `to_dict`."""
+        return _from_known(cls, d, "sampling")
+
+
+@dataclass(frozen=True)
+class DoeConfig:
+    """All hyper-parameters of a Doe world model: vocabulary, image size, components, format, decoding."""
+
+    name: str = "builtin"
+    layout: VocabLayout = field(default_factory=lambda: compact_layout(1024, 2048, pad_to=64))
+    image_width: int = 128
+    image_height: int = 72
+    size_token_unit: int = 1          # latent rows per size-token step (Lumina: 2, it counts 32-px grids)
+    vq: VQConfig = field(default_factory=VQConfig)
+    transformer: TransformerConfig = field(default_factory=TransformerConfig)
+    action: ActionConfig = field(default_factory=ActionConfig)
+    text_vocab_size: int = 2048       # BPE size of a trained text tokenizer (compact layout)
+    plan_encoding: str = "per_step"   # "per_step": each block is the motion from the previous waypoint
+    horizon: int = 6                  # waypoints per plan (p)
+    step_s: float = 0.5               # time between waypoints and between frames
+    history_frames: int = 5           # frames kept in the context, the latest included
+    action_loss_weight: float = 5.0   # paper 4.1: action tokens weigh x5
+    z_loss_weight: float = 1e-5       # paper 4.1 / Lumina-mGPT
+    prompts: Prompts = field(default_factory=Prompts)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    # RoPE tables are fp32: past this absolute position a stream re-encodes its kept frames from BOS
+    rebuild_position: int = 16384
+
+    def __post_init__(self) -> None:
+        if self.plan_encoding not in PLAN_ENCODINGS:
+            raise ValueError(f"plan_encoding must be one of {PLAN_ENCODINGS}, got {self.plan_encoding!r}")
+        if self.layout.name not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout.name!r}")
+        if self.transformer.vocab_size < self.layout.size:
+            raise ValueError(f"transformer vocab_size {self.transformer.vocab_size} < layout size {self.layout.size}")
+        if self.action.horizon != self.horizon or self.horizon - 1 > self.layout.mask_count:
+            raise ValueError(f"horizon {self.horizon}: action.horizon is {self.action.horizon} and the layout has "
+                             f"{self.layout.mask_count} mask ids (need horizon - 1)")
+        if self.history_frames < 1:
+            raise ValueError(f"history_frames must be >= 1, got {self.history_frames}")
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def grid(self) -> tuple[int, int]:
+        """(h, w) of the VQ latent grid for the model's input size."""
+        f = self.vq.downsample
+        return self.image_height // f, self.image_width // f
+
+    def image_block_len(self) -> int:
+        """Tokens of one image block: BOI, 2 size tokens, h rows of w codes + newline, EOI."""
+        h, w = self.grid
+        return 4 + h * (w + 1)
+
+    # ------------------------------------------------------------------ (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly nested dict."""
+        d: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            d[f.name] = v.to_dict() if hasattr(v, "to_dict") else v
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> DoeConfig:
+        """Inverse of `to_dict`; unknown keys are a UserError."""
+        d = dict(d)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise UserError(f"doe config: unknown key(s) {unknown}; expected a subset of {sorted(known)}")
+        nested = {"layout": VocabLayout, "vq": VQConfig, "transformer": TransformerConfig,
+                  "action": ActionConfig, "prompts": Prompts, "sampling": SamplingConfig}
+        for key, kind in nested.items():
+            if key in d:
+                d[key] = kind.from_dict(d[key])
+        return cls(**d)
+
+    # ------------------------------------------------------------------ presets
+    @classmethod
+    def builtin(cls) -> DoeConfig:
+        """The shipped model: 128x72 input, /8 VQ with 1024 codes (16x9 grid), ~2k BPE, 384-wide x 8 layers."""
+        layout = compact_layout(n_image_codes=1024, n_text=2048, n_size_tokens=64, pad_to=64)
+        return cls(
+            name="builtin",
+            layout=layout,
+            image_width=128,
+            image_height=72,
+            vq=VQConfig.builtin(),
+            transformer=TransformerConfig(
+                vocab_size=layout.size, hidden_size=384, intermediate_size=1024, num_hidden_layers=8,
+                num_attention_heads=6, max_position_embeddings=2048),
+            text_vocab_size=2048,
+            plan_encoding="per_step",
+            # Doe samples images from the top 200 of 8192 codes; a 1024-code book gets 64 (a proportional 25
+            # makes small codebooks collapse onto a few flat textures)
+            sampling=SamplingConfig(image_top_k=64),
+        )
+
+    @classmethod
+    def tiny(cls) -> DoeConfig:
+        """For tests: 64x32 input, /8 VQ with 64 codes (8x4 grid), 320 BPE ids, 64 wide x 2 layers."""
+        layout = compact_layout(n_image_codes=64, n_text=320, n_size_tokens=16, pad_to=8)
+        return cls(
+            name="tiny",
+            layout=layout,
+            image_width=64,
+            image_height=32,
+            vq=VQConfig(ch=32, ch_mult=(1, 1, 1, 1), num_res_blocks=1, z_channels=16, embed_dim=16,
+                        n_embed=64, resolution=64),
+            transformer=TransformerConfig(
+                vocab_size=layout.size, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
+                num_attention_heads=4, max_position_embeddings=512),
+            text_vocab_size=320,
+            sampling=SamplingConfig(image_top_k=16, max_text_tokens=12),
+        )
+
+    @classmethod
+    def doe1(cls, layout: VocabLayout, transformer: TransformerConfig, vq: VQConfig) -> DoeConfig:
+        """The Doe-1 / Lumina-mGPT setting: Chameleon layout, 672x384 (42x24 latent, /16), cumulative plans."""
+        return cls(
+            name="doe1",
+            layout=layout,
+            image_width=672,
+            image_height=384,
+            size_token_unit=2,  # Lumina's size tokens count 32-px grids = 2x2 latents
+            vq=vq,
+            transformer=transformer,
+            text_vocab_size=0,
+            plan_encoding="cumulative",
+            rebuild_position=max(4 * transformer.max_position_embeddings, 16384),
+        )
+
+    def with_changes(self, **changes: Any) -> DoeConfig:
+        """A copy with some fields replaced (the dataclass is frozen)."""
+        return replace(self, **changes)

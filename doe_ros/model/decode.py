@@ -1,0 +1,368 @@
+"""Constrained decoding over DoeTransformer + KVCache: grammars per modality, CFG inside images, plans.
+
+A grammar says which ids may come next given what it has emitted: an int when the next token is forced
+(no logits needed), else a boolean mask over the vocabulary. `generate` samples under a grammar, feeding
+every emitted token into the cache, so the cache always holds the whole generated block.
+
+- text: BPE/number ids until SEP (forced after `max_tokens`); image codes and action ids are never allowed.
+- image: `BOI, size(h), size(w), (w codes + NEWLINE) x h, EOI, SEP`; newline and EOI are forced by counting.
+  Classifier-free guidance (Lumina-mGPT, reference/doe1_lumina.md 2) runs only on image-code steps: the
+  unconditional branch is the tokens from the last BOI onward in a cache of its own, and
+  `scores = g * (cond - uncond) + uncond`; skipped when g == 1.
+- plan: `[BOA, x, y, yaw, EOA]` greedy (`decode_plan`), then mask ids + SEP in ONE forward pass whose
+  logits give waypoints 2..p (see sequence.py for the alignment).
+
+Unlike Doe-1's released eval loop (reference/doe1_lumina.md 1.6), the configured per-modality top-k and the
+CFG scale are really applied, and BOS is written once, at the start of a stream, never per call.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+
+if TYPE_CHECKING:
+    from doe_ros.model.kv_cache import KVCache
+    from doe_ros.model.transformer import DoeTransformer
+    from doe_ros.model.vocab import VocabLayout
+
+TOKENS_PER_WAYPOINT = 5  # BOA, x, y, yaw, EOA
+
+
+@dataclass(frozen=True)
+class SampleSpec:
+    """How one modality is sampled: temperature 0 = greedy argmax; top_k 0 = no truncation."""
+
+    temperature: float = 0.0
+    top_k: int = 0
+
+
+GREEDY = SampleSpec()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Vocabulary masks
+
+
+class VocabMasks:
+    """Boolean masks over the vocabulary, built once per layout and device."""
+
+    def __init__(self, layout: "VocabLayout", vocab_size: int, device: torch.device | str = "cpu"):
+        lay = layout
+        self.layout = lay
+        self.size = vocab_size
+        dev = torch.device(device)
+        if vocab_size < lay.size:
+            raise ValueError(f"model vocab {vocab_size} is smaller than the layout's {lay.size} ids")
+
+        def mask(ranges) -> torch.Tensor:
+            m = torch.zeros(vocab_size, dtype=torch.bool)
+            for r in ranges:
+                m[r.start:r.stop] = True
+            return m
+
+        codes = torch.zeros(vocab_size, dtype=torch.bool)
+        codes[torch.as_tensor(lay.image_code_ids, dtype=torch.long)] = True
+        self.image_codes = codes.to(dev)
+        self.xy = mask([lay.number_ids()]).to(dev)
+        self.yaw = mask([lay.yaw_ids()]).to(dev)
+        # size 0 would be an empty image: never sampled
+        self.size_tokens = mask([range(lay.size_token_base + 1, lay.size_token_base + lay.size_token_count)]).to(dev)
+        # Chameleon's text span encloses reserved ids: clear every non-text block explicitly.
+        text = mask([lay.text_ids(), lay.number_ids()])
+        text &= ~codes
+        text &= ~mask([lay.yaw_ids(), lay.mask_ids(),
+                       range(lay.size_token_base, lay.size_token_base + lay.size_token_count)])
+        for sid in lay.specials().values():
+            text[sid] = False
+        text[lay.sep] = True
+        self.text = text.to(dev)
+        action = mask([lay.yaw_ids(), lay.mask_ids()])
+        action[lay.boa] = action[lay.eoa] = True
+        self.action_only = action.to(dev)  # ids that never occur in text (x/y bins double as numbers)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Grammars
+
+
+class Grammar(ABC):
+    """Base: `allowed()` -> forced id or bool mask; `advance(tok)`; `done`; `guided` (CFG applies)."""
+
+    done: bool = False
+    guided: bool = False
+
+    @abstractmethod
+    def allowed(self) -> int | torch.Tensor:
+        """The forced next id, or a (V,) bool mask of the ids allowed next."""
+
+    @abstractmethod
+    def advance(self, token: int) -> None:
+        """Record the emitted token."""
+
+
+class TextGrammar(Grammar):
+    """Text turn: text/number ids until SEP; SEP forced after `max_tokens` content tokens."""
+
+    def __init__(self, masks: VocabMasks, max_tokens: int):
+        self.masks = masks
+        self.max_tokens = max_tokens
+        self.count = 0
+        self.done = False
+
+    def allowed(self) -> int | torch.Tensor:
+        if self.count >= self.max_tokens:
+            return self.masks.layout.sep
+        return self.masks.text
+
+    def advance(self, token: int) -> None:
+        self.count += 1
+        if token == self.masks.layout.sep:
+            self.done = True
+
+
+class ImageGrammar(Grammar):
+    """`BOI, size(h), size(w), rows, EOI, SEP`; size tokens are forced when h/w are given, else sampled.
+
+    `unit` is latent rows/columns per size-token step (Lumina's size tokens count 2x2-latent grids).
+    """
+
+    def __init__(self, masks: VocabMasks, h: int | None = None, w: int | None = None, unit: int = 1,
+                 end_turn: bool = True):
+        self.masks = masks
+        self.lay = masks.layout
+        self.h, self.w, self.unit = h, w, unit
+        self.end_turn = end_turn
+        self.stage = 0  # 0 BOI, 1 size h, 2 size w, 3 body, 4 SEP, 5 done
+        self.row = self.col = 0
+        self.emitted: list[int] = []
+        self.done = False
+
+    @property
+    def guided(self) -> bool:
+        """True while the next token is an image code (not a forced newline/EOI)."""
+        return self.stage == 3 and self.col < self.w
+
+    def _size_id(self, n: int | None) -> int | torch.Tensor:
+        if n is None:
+            return self.masks.size_tokens
+        if n % self.unit:
+            raise ValueError(f"image side {n} is not a multiple of the size-token unit {self.unit}")
+        return self.lay.size_token(n // self.unit)
+
+    def allowed(self) -> int | torch.Tensor:
+        if self.stage == 0:
+            return self.lay.boi
+        if self.stage == 1:
+            return self._size_id(self.h)
+        if self.stage == 2:
+            return self._size_id(self.w)
+        if self.stage == 3:
+            if self.col == self.w:
+                return self.lay.img_newline
+            if self.row == self.h:
+                return self.lay.eoi
+            return self.masks.image_codes
+        return self.lay.sep
+
+    def advance(self, token: int) -> None:
+        self.emitted.append(token)
+        if self.stage in (1, 2):
+            n = (token - self.lay.size_token_base) * self.unit
+            if self.stage == 1:
+                self.h = n
+            else:
+                self.w = n
+            if n <= 0:
+                raise ValueError(f"image size token {token} gives an empty side")
+            self.stage += 1
+        elif self.stage == 0:
+            self.stage = 1
+        elif self.stage == 3:
+            if token == self.lay.eoi:
+                self.stage = 4 if self.end_turn else 5
+            elif token == self.lay.img_newline:
+                self.row += 1
+                self.col = 0
+            else:
+                self.col += 1
+        else:
+            self.stage = 5
+        self.done = self.stage == 5
+
+    @property
+    def since_boi(self) -> list[int]:
+        """Tokens emitted from BOI onward (the unconditional branch's prompt)."""
+        return list(self.emitted)
+
+
+class PlanGrammar(Grammar):
+    """One waypoint block `[BOA, x, y, yaw, EOA]`."""
+
+    def __init__(self, masks: VocabMasks):
+        self.masks = masks
+        self.pos = 0
+        self.done = False
+
+    def allowed(self) -> int | torch.Tensor:
+        lay, m = self.masks.layout, self.masks
+        return (lay.boa, m.xy, m.xy, m.yaw, lay.eoa)[self.pos]
+
+    def advance(self, token: int) -> None:
+        self.pos += 1
+        self.done = self.pos == TOKENS_PER_WAYPOINT
+
+
+# ---------------------------------------------------------------------------------------------------
+# Sampling and the generation loop
+
+
+def guided_scores(cond: torch.Tensor, uncond: torch.Tensor, scale: float) -> torch.Tensor:
+    """Classifier-free guidance: `scale * (cond - uncond) + uncond` (scale 1 returns cond)."""
+    if scale == 1.0:
+        return cond
+    return scale * (cond - uncond) + uncond
+
+
+def sample(scores: torch.Tensor, allowed: torch.Tensor, spec: SampleSpec,
+           generator: torch.Generator | None) -> int:
+    """Pick one id among `allowed` from (V,) scores: greedy, or temperature + top-k sampling."""
+    scores = scores.float().masked_fill(~allowed, float("-inf"))
+    if spec.temperature <= 0:
+        return int(scores.argmax())
+    scores = scores / spec.temperature
+    k = spec.top_k
+    if 0 < k < int(allowed.sum()):
+        kth = torch.topk(scores, k).values[-1]
+        scores = scores.masked_fill(scores < kth, float("-inf"))
+    # sample on the CPU so a CPU torch.Generator gives the same draw whatever device the model uses
+    probs = torch.softmax(scores, dim=-1).cpu()
+    return int(torch.multinomial(probs, 1, generator=generator))
+
+
+@torch.inference_mode()
+def feed(model: "DoeTransformer", cache: "KVCache", ids: list[int]) -> torch.Tensor:
+    """Append `ids` to the cache in one forward pass; returns the last position's logits (V,)."""
+    if not ids:
+        raise ValueError("feed: no ids")
+    x = torch.tensor([ids], dtype=torch.long, device=model.lm_head.weight.device)
+    return model(x, cache, last_only=True)[0, -1]
+
+
+@dataclass
+class Trace:
+    """Per sampled step: the grammar kind and the final scores (after CFG, before masking)."""
+
+    kinds: list[str]
+    scores: list[torch.Tensor]
+
+    @classmethod
+    def empty(cls) -> "Trace":
+        """A trace with no steps yet."""
+        return cls([], [])
+
+
+@torch.inference_mode()
+def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, grammar: Grammar,
+             spec: SampleSpec = GREEDY, generator: torch.Generator | None = None, cfg_scale: float = 1.0,
+             feed_last: bool = True, trace: Trace | None = None) -> tuple[list[int], torch.Tensor | None]:
+    """Sample tokens under `grammar` from `logits` (the next-token logits of the cache's last position).
+
+    Every emitted token is fed into `cache` (the last one only if `feed_last`); returns (tokens, the
+    next-token logits after the last fed token, or None when it was not fed). `cfg_scale != 1` runs the
+    unconditional image branch while `grammar.guided` holds.
+    """
+    out: list[int] = []
+    ucache = None
+    ulogits = None
+    use_cfg = cfg_scale != 1.0 and isinstance(grammar, ImageGrammar)
+    while not grammar.done:
+        allowed = grammar.allowed()
+        if isinstance(allowed, int):
+            tok = allowed
+        else:
+            scores = logits
+            if ulogits is not None and grammar.guided:
+                scores = guided_scores(logits.float(), ulogits.float(), cfg_scale)
+            if trace is not None:
+                trace.kinds.append(type(grammar).__name__)
+                trace.scores.append(scores.detach().float().cpu().clone())
+            tok = sample(scores, allowed, spec, generator)
+        grammar.advance(tok)
+        out.append(tok)
+        if grammar.done and not feed_last:
+            return out, None
+        logits = model.step(tok, cache)[0]
+        if use_cfg:
+            in_body = grammar.stage == 3
+            if in_body and ucache is None:
+                # BOI + size tokens are in: start the unconditional branch from them, in its own cache
+                ucache = model.new_cache(max_tokens=len(grammar.since_boi) + 64, dtype=cache.dtype)
+                ulogits = feed(model, ucache, grammar.since_boi)
+            elif in_body:
+                ulogits = model.step(tok, ucache)[0]
+            else:  # before BOI's sizes or after EOI: no unconditional branch
+                ucache, ulogits = None, None
+    return out, logits
+
+
+def generate_text(model, cache, logits, masks: VocabMasks, spec: SampleSpec, max_tokens: int,
+                  generator: torch.Generator | None = None, trace: Trace | None = None
+                  ) -> tuple[list[int], torch.Tensor]:
+    """A text answer up to and including SEP (fed into the cache); returns (ids, next logits)."""
+    ids, logits = generate(model, cache, logits, TextGrammar(masks, max_tokens), spec, generator, trace=trace)
+    return ids, logits
+
+
+def generate_image(model, cache, logits, masks: VocabMasks, h: int, w: int, unit: int, spec: SampleSpec,
+                   cfg_scale: float = 1.0, generator: torch.Generator | None = None,
+                   trace: Trace | None = None) -> tuple[list[int], torch.Tensor]:
+    """An image block `BOI .. EOI SEP` of h x w latent codes (fed into the cache); returns (ids, next logits)."""
+    grammar = ImageGrammar(masks, h, w, unit)
+    return generate(model, cache, logits, grammar, spec, generator, cfg_scale, trace=trace)
+
+
+def image_block_codes(ids: list[int], layout: "VocabLayout", unit: int = 1) -> torch.Tensor:
+    """Parse `BOI, size(h), size(w), rows, EOI[, SEP]` into an (h, w) tensor of codebook indices."""
+    if len(ids) < 4 or ids[0] != layout.boi:
+        raise ValueError("image block: expected ids starting with BOI, size(h), size(w)")
+    h = (ids[1] - layout.size_token_base) * unit
+    w = (ids[2] - layout.size_token_base) * unit
+    body = ids[3:3 + h * (w + 1)]
+    if len(body) != h * (w + 1) or ids[3 + h * (w + 1)] != layout.eoi:
+        raise ValueError(f"image block: expected {h} rows of {w} codes + newline, then EOI")
+    grid = torch.tensor(body, dtype=torch.long).view(h, w + 1)
+    if not bool((grid[:, -1] == layout.img_newline).all()):
+        raise ValueError("image block: a row does not end with the newline token")
+    return layout.ids_to_codes(grid[:, :-1])
+
+
+@torch.inference_mode()
+def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, masks: VocabMasks,
+                mask_ids: list[int]) -> list[int]:
+    """Waypoint 1 greedily under `PlanGrammar`, then `[EOA] + mask_ids + [SEP]` in one forward pass.
+
+    The logits at chunk positions 0 .. len(mask_ids)-1 (EOA and all masks but the last; the reference's
+    `logits[-27:-2]`) predict the real tokens the masks stand for; each slot's argmax is restricted to
+    its bin range (BOA/EOA slots are written as anchors). Returns 5 * p ids `[BOA x y yaw EOA] x p`; the
+    cache ends up holding the whole plan block including SEP.
+    """
+    lay = masks.layout
+    wp1, _ = generate(model, cache, logits, PlanGrammar(masks), GREEDY, feed_last=False)
+    chunk = [wp1[-1], *mask_ids, lay.sep]
+    x = torch.tensor([chunk], dtype=torch.long, device=model.lm_head.weight.device)
+    out = model(x, cache)[0].float()
+    ids = list(wp1)
+    slot_masks = (None, masks.xy, masks.xy, masks.yaw, None)
+    for j in range(len(mask_ids)):
+        slot = j % TOKENS_PER_WAYPOINT
+        if slot == 0:
+            ids.append(lay.boa)
+        elif slot == TOKENS_PER_WAYPOINT - 1:
+            ids.append(lay.eoa)
+        else:
+            ids.append(int(out[j].masked_fill(~slot_masks[slot], float("-inf")).argmax()))
+    return ids

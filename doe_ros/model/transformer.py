@@ -1,0 +1,449 @@
+"""The Chameleon decoder behind Doe-1: one causal transformer over image, text and action tokens.
+
+Numerics follow transformers' `modeling_chameleon.py` (5.x): RMSNorm with fp32 statistics, per-head
+LayerNorm qk-norm over head_dim applied before rotate-half RoPE, SwiGLU MLP, untied `lm_head`, pre-norm
+or swin-norm blocks. Parameter names equal `ChameleonForConditionalGeneration`'s so HF, Lumina-mGPT and
+Doe-1 checkpoints load by name (see checkpoint.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from doe_ros.errors import UserError
+from doe_ros.model.kv_cache import KVCache
+
+QK_NORM_EPS = 1e-5  # hard-wired in Chameleon's qk LayerNorm, independent of rms_norm_eps
+INIT_STD = 0.02  # Chameleon's initializer_range
+QK_NORM_SHAPES = ("heads", "single")
+
+
+@dataclass(frozen=True)
+class TransformerConfig:
+    """Hyper-parameters of the decoder; defaults are the built-in compact model."""
+
+    vocab_size: int = 7000
+    hidden_size: int = 384
+    intermediate_size: int = 1024
+    num_hidden_layers: int = 6
+    num_attention_heads: int = 6
+    num_key_value_heads: int | None = None  # None = multi-head attention (kv heads = heads)
+    max_position_embeddings: int = 2048
+    rms_norm_eps: float = 1e-5
+    rope_theta: float = 10000.0
+    swin_norm: bool = False
+    # "heads": q_norm/k_norm affine params [heads, head_dim] (HF); "single": [1, head_dim] (Lumina/Doe-1)
+    qk_norm_shape: str = "single"
+    attention_bias: bool = False
+    mlp_bias: bool = False
+    dropout: float = 0.0  # residual dropout in each block (Lumina-mGPT finetuning uses 0.05)
+
+    def __post_init__(self):
+        if min(self.vocab_size, self.hidden_size, self.intermediate_size, self.num_hidden_layers) < 1:
+            raise ValueError(f"vocab, widths and layer count must be >= 1: {self}")
+        if self.hidden_size % self.num_attention_heads:
+            raise ValueError(f"hidden_size {self.hidden_size} not divisible by {self.num_attention_heads} heads")
+        if self.num_attention_heads % self.kv_heads:
+            raise ValueError(f"{self.num_attention_heads} heads not divisible by {self.kv_heads} kv heads")
+        if self.head_dim % 2:
+            raise ValueError(f"RoPE needs an even head_dim, got {self.head_dim}")
+        if self.qk_norm_shape not in QK_NORM_SHAPES:
+            raise ValueError(f"qk_norm_shape must be one of {QK_NORM_SHAPES}, got {self.qk_norm_shape!r}")
+
+    @property
+    def head_dim(self) -> int:
+        """Width of one attention head."""
+        return self.hidden_size // self.num_attention_heads
+
+    @property
+    def kv_heads(self) -> int:
+        """Key/value heads (fewer than query heads = grouped-query attention)."""
+        return self.num_key_value_heads or self.num_attention_heads
+
+    def to_dict(self) -> dict:
+        """Plain dict for config.json."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TransformerConfig:
+        """Inverse of to_dict; missing keys take defaults, unknown keys are a UserError."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise UserError(f"transformer config: unknown key(s) {unknown}; expected a subset of {sorted(known)}")
+        return cls(**d)
+
+    @classmethod
+    def from_hf_config(cls, d: dict, qk_norm_shape: str = "heads") -> TransformerConfig:
+        """Read a transformers ChameleonConfig config.json dict (4.x `rope_theta` or 5.x `rope_parameters`)."""
+        if d.get("hidden_act", "silu") != "silu":
+            raise UserError(f"Chameleon config: hidden_act {d['hidden_act']!r} unsupported, expected 'silu'")
+        rope = d.get("rope_parameters") or d.get("rope_scaling") or {}
+        rope_type = rope.get("rope_type", rope.get("type", "default"))
+        if rope_type != "default":
+            raise UserError(f"Chameleon config: rope_type {rope_type!r} unsupported, expected 'default'")
+        theta = rope.get("rope_theta", d.get("rope_theta", 10000.0))
+        try:
+            return cls(
+                vocab_size=d["vocab_size"],
+                hidden_size=d["hidden_size"],
+                intermediate_size=d["intermediate_size"],
+                num_hidden_layers=d["num_hidden_layers"],
+                num_attention_heads=d["num_attention_heads"],
+                num_key_value_heads=d.get("num_key_value_heads"),
+                max_position_embeddings=d.get("max_position_embeddings", 4096),
+                rms_norm_eps=d.get("rms_norm_eps", 1e-5),
+                rope_theta=float(theta),
+                swin_norm=bool(d.get("swin_norm", False)),
+                qk_norm_shape=qk_norm_shape,
+                attention_bias=bool(d.get("attention_bias", False)),
+                mlp_bias=bool(d.get("mlp_bias", False)),
+                dropout=float(d.get("dropout", 0.0)),
+            )
+        except KeyError as e:
+            raise UserError(f"Chameleon config.json lacks key {e.args[0]!r}") from None
+
+
+class RMSNorm(nn.Module):
+    """RMSNorm with fp32 statistics; the weight multiplies after casting back (as HF Chameleon/Llama)."""
+
+    def __init__(self, dim: int, eps: float):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(dim))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # F.rms_norm is x * rsqrt(mean(x^2) + eps), the same arithmetic as HF's, in one kernel
+        return self.weight * F.rms_norm(x.float(), (x.shape[-1],), eps=self.eps).to(x.dtype)
+
+
+class QKNorm(nn.Module):
+    """LayerNorm over head_dim with per-head (or one shared) affine params: Chameleon's qk-norm."""
+
+    def __init__(self, rows: int, head_dim: int):
+        super().__init__()
+        # rows = heads or 1; [1, head_dim] broadcasts over heads, which equals Lumina's repeat_interleave
+        self.weight = nn.Parameter(torch.ones(rows, head_dim))
+        self.bias = nn.Parameter(torch.zeros(rows, head_dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, T, heads, head_dim)."""
+        x = F.layer_norm(x, (x.shape[-1],), None, None, eps=QK_NORM_EPS)
+        return x * self.weight + self.bias
+
+
+class Rotary(nn.Module):
+    """Rotate-half (NeoX/Llama) RoPE over the full head_dim with a cos/sin table built lazily per device."""
+
+    def __init__(self, head_dim: int, theta: float, max_positions: int):
+        super().__init__()
+        self.head_dim = head_dim
+        self.theta = theta
+        self.size = max_positions
+        # plain attributes, not buffers: rebuilt on first use, so meta-device construction (streaming
+        # checkpoint load) and .to(device) need no special care
+        self._cos: torch.Tensor | None = None
+        self._sin: torch.Tensor | None = None
+
+    def _build(self, size: int, device: torch.device) -> None:
+        """Table in fp32 exactly as HF computes it: positions * inv_freq, then cos/sin."""
+        inv_freq = 1.0 / (self.theta ** (torch.arange(0, self.head_dim, 2, dtype=torch.float) / self.head_dim))
+        freqs = torch.arange(size, dtype=torch.float)[:, None] * inv_freq[None, :]
+        emb = torch.cat((freqs, freqs), dim=-1)
+        self._cos, self._sin = emb.cos().to(device), emb.sin().to(device)
+        self.size = size
+
+    def table(self, end: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """cos/sin tables covering positions [0, end) on `device` (grown by doubling: streams run long)."""
+        if self._cos is None or self._cos.device != device or end > self._cos.shape[0]:
+            size = self.size
+            while size < end:
+                size *= 2
+            self._build(size, device)
+        return self._cos, self._sin
+
+    def forward(self, start: int, length: int, positions: torch.Tensor | None, device: torch.device):
+        """cos/sin of shape (T, head_dim) for contiguous positions, or (B, T, head_dim) for an override."""
+        if positions is None:
+            cos, sin = self.table(start + length, device)
+            return cos[start : start + length], sin[start : start + length]
+        cos, sin = self.table(int(positions.max()) + 1, device)
+        return cos[positions], sin[positions]
+
+
+def signed_sin(sin: torch.Tensor) -> torch.Tensor:
+    """sin with its first half negated, so rotate_half(x) * sin == roll(x, D/2) * signed_sin exactly."""
+    half = sin.shape[-1] // 2
+    return torch.cat((-sin[..., :half], sin[..., half:]), dim=-1)
+
+
+def rope_signed(x: torch.Tensor, cos: torch.Tensor, sin_signed: torch.Tensor) -> torch.Tensor:
+    """Rotate-half RoPE as 4 ops (roll instead of slice/neg/cat); bit-identical to HF's formula."""
+    return x * cos + x.roll(x.shape[-1] // 2, dims=-1) * sin_signed
+
+
+def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+    """x: (..., T, head_dim) rotated by RoPE; cos/sin as HF builds them, broadcast as (T, D) or (B, 1, T, D)."""
+    return rope_signed(x, cos, signed_sin(sin))
+
+
+class ForwardContext(NamedTuple):
+    """What every layer of one forward call shares: RoPE rows, the cache and the attention mask."""
+
+    cos: torch.Tensor
+    sin_signed: torch.Tensor  # see signed_sin
+    cache: KVCache | None
+    start: int  # cache slot of the first new token
+    mask: torch.Tensor | None  # boolean (T, start + T) for a chunk after cached tokens, else None
+    causal: bool
+
+
+class FusedLinears:
+    """Linears on the same input sharing one input-major [in, sum(out)] weight: one matmul instead of several.
+
+    The member Parameters become views into the shared tensor, so names, shapes, values, state_dict,
+    load_state_dict and in-place optimizer updates are unchanged. If any member is replaced (`.to()`,
+    a new Parameter), `valid()` turns False and the module falls back to its separate linears.
+    """
+
+    def __init__(self, linears: list[nn.Linear]):
+        with torch.no_grad():
+            self.weight_t = torch.cat([lin.weight for lin in linears]).t().contiguous()
+            has_bias = linears[0].bias is not None
+            self.bias = torch.cat([lin.bias for lin in linears]) if has_bias else None
+            self.sizes = [lin.out_features for lin in linears]
+            offset = 0
+            for lin, size in zip(linears, self.sizes):
+                lin.weight.data = self.weight_t[:, offset : offset + size].t()
+                if has_bias:
+                    lin.bias.data = self.bias[offset : offset + size]
+                offset += size
+        self.linears = linears
+        self._ptrs = self._current_ptrs()
+
+    def _current_ptrs(self) -> list[int]:
+        """Storage addresses of the members' weights and biases."""
+        return [t.data_ptr() for lin in self.linears for t in (lin.weight, lin.bias) if t is not None]
+
+    def valid(self) -> bool:
+        """True while every member still is a view into the shared tensors."""
+        return self._current_ptrs() == self._ptrs
+
+    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return F.linear(x, self.weight_t.t(), self.bias).split(self.sizes, dim=-1)
+
+
+class Attention(nn.Module):
+    """Causal self-attention with qk-norm, RoPE, optional GQA and a KV cache."""
+
+    def __init__(self, config: TransformerConfig):
+        super().__init__()
+        c = config
+        self.heads, self.kv_heads, self.head_dim = c.num_attention_heads, c.kv_heads, c.head_dim
+        self.q_proj = nn.Linear(c.hidden_size, self.heads * self.head_dim, bias=c.attention_bias)
+        self.k_proj = nn.Linear(c.hidden_size, self.kv_heads * self.head_dim, bias=c.attention_bias)
+        self.v_proj = nn.Linear(c.hidden_size, self.kv_heads * self.head_dim, bias=c.attention_bias)
+        self.o_proj = nn.Linear(c.hidden_size, c.hidden_size, bias=c.attention_bias)
+        single = c.qk_norm_shape == "single"
+        self.q_norm = QKNorm(1 if single else self.heads, self.head_dim)
+        self.k_norm = QKNorm(1 if single else self.kv_heads, self.head_dim)
+        self.fused: FusedLinears | None = None  # set by DoeTransformer.set_decode_layout
+
+    def forward(self, x: torch.Tensor, ctx: ForwardContext, layer: int) -> torch.Tensor:
+        """x: (B, T, hidden); returns (B, T, hidden)."""
+        B, T, _ = x.shape
+        if self.fused is not None and self.fused.valid():
+            q, k, v = self.fused(x)
+        else:
+            q, k, v = self.q_proj(x), self.k_proj(x), self.v_proj(x)
+        q = self.q_norm(q.reshape(B, T, self.heads, self.head_dim)).transpose(1, 2)
+        k = self.k_norm(k.reshape(B, T, self.kv_heads, self.head_dim)).transpose(1, 2)
+        v = v.reshape(B, T, self.kv_heads, self.head_dim).transpose(1, 2)
+        q, k = rope_signed(q, ctx.cos, ctx.sin_signed), rope_signed(k, ctx.cos, ctx.sin_signed)
+        cache = ctx.cache
+        if cache is not None:
+            k, v = cache.write(layer, ctx.start, k.to(cache.dtype), v.to(cache.dtype))
+            k, v = k.to(q.dtype), v.to(q.dtype)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=ctx.mask, is_causal=ctx.causal, enable_gqa=self.kv_heads != self.heads
+        )
+        return self.o_proj(y.transpose(1, 2).reshape(B, T, -1))
+
+
+class MLP(nn.Module):
+    """SwiGLU: down(silu(gate(x)) * up(x))."""
+
+    def __init__(self, config: TransformerConfig):
+        super().__init__()
+        c = config
+        self.gate_proj = nn.Linear(c.hidden_size, c.intermediate_size, bias=c.mlp_bias)
+        self.up_proj = nn.Linear(c.hidden_size, c.intermediate_size, bias=c.mlp_bias)
+        self.down_proj = nn.Linear(c.intermediate_size, c.hidden_size, bias=c.mlp_bias)
+        self.fused: FusedLinears | None = None  # gate+up, set by DoeTransformer.set_decode_layout
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.fused is not None and self.fused.valid():
+            gate, up = self.fused(x)
+        else:
+            gate, up = self.gate_proj(x), self.up_proj(x)
+        return self.down_proj(F.silu(gate) * up)
+
+
+class Block(nn.Module):
+    """Pre-norm block `x + f(norm(x))`, or swin-norm `x + norm(f(x))` (Chameleon-34B)."""
+
+    def __init__(self, config: TransformerConfig):
+        super().__init__()
+        self.self_attn = Attention(config)
+        self.mlp = MLP(config)
+        self.input_layernorm = RMSNorm(config.hidden_size, config.rms_norm_eps)
+        self.post_attention_layernorm = RMSNorm(config.hidden_size, config.rms_norm_eps)
+        self.swin_norm = config.swin_norm
+        self.dropout = nn.Dropout(config.dropout)
+
+    def forward(self, x: torch.Tensor, ctx: ForwardContext, layer: int) -> torch.Tensor:
+        # dropout only while training with p > 0: a no-op module call per branch is measurable per token
+        drop = self.dropout if self.training and self.dropout.p > 0 else _identity
+        if self.swin_norm:
+            x = x + drop(self.input_layernorm(self.self_attn(x, ctx, layer)))
+            return x + drop(self.post_attention_layernorm(self.mlp(x)))
+        x = x + drop(self.self_attn(self.input_layernorm(x), ctx, layer))
+        return x + drop(self.mlp(self.post_attention_layernorm(x)))
+
+
+def _identity(x: torch.Tensor) -> torch.Tensor:
+    """Stand-in for dropout at inference."""
+    return x
+
+
+class DecoderStack(nn.Module):
+    """The `model.*` namespace of ChameleonForConditionalGeneration (without the VQ model)."""
+
+    def __init__(self, config: TransformerConfig):
+        super().__init__()
+        self.embed_tokens = nn.Embedding(config.vocab_size, config.hidden_size)
+        self.layers = nn.ModuleList(Block(config) for _ in range(config.num_hidden_layers))
+        self.norm = RMSNorm(config.hidden_size, config.rms_norm_eps)
+
+
+class DoeTransformer(nn.Module):
+    """Chameleon causal LM: ids (B, T) -> logits (B, T, V), with an optional KV cache."""
+
+    def __init__(self, config: TransformerConfig):
+        super().__init__()
+        self.config = config
+        self.model = DecoderStack(config)
+        self.lm_head = nn.Linear(config.hidden_size, config.vocab_size, bias=False)
+        self.rotary = Rotary(config.head_dim, config.rope_theta, config.max_position_embeddings)
+        self.apply(self._init_weights)
+
+    @staticmethod
+    def _init_weights(module: nn.Module) -> None:
+        """Normal(0, 0.02) for linears and embeddings, zero biases (norms init themselves to identity)."""
+        if isinstance(module, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(module.weight, mean=0.0, std=INIT_STD)
+        if isinstance(module, nn.Linear) and module.bias is not None:
+            nn.init.zeros_(module.bias)
+
+    def forward(
+        self,
+        input_ids: torch.Tensor | None,
+        cache: KVCache | None = None,
+        inputs_embeds: torch.Tensor | None = None,
+        positions: torch.Tensor | None = None,
+        last_only: bool = False,
+    ) -> torch.Tensor:
+        """Logits (B, T, V), or (B, 1, V) with `last_only`.
+
+        With a cache, positions continue from `cache.position` and the new K/V are appended. `positions`
+        (T,) or (B, T) overrides the absolute RoPE positions; the cache then continues after the last one.
+        """
+        x = self.model.embed_tokens(input_ids) if inputs_embeds is None else inputs_embeds
+        B, T, _ = x.shape
+        start = 0
+        if cache is not None:
+            if cache.batch != B:
+                raise ValueError(f"cache batch {cache.batch} != input batch {B}")
+            start = cache.reserve(T)
+        first = cache.position if cache is not None else 0
+        if positions is not None:
+            positions = positions.to(x.device)
+            if positions.dim() == 2:
+                positions = positions[:, None]  # (B, 1, T) broadcasts over heads
+        cos, sin = self.rotary(first, T, positions, x.device)
+        mask = None
+        if start > 0 and T > 1:  # a chunk after cached tokens: query i sees keys up to start + i
+            mask = torch.ones(T, start + T, dtype=torch.bool, device=x.device).tril(diagonal=start)
+        sin_signed = signed_sin(sin.to(x.dtype))
+        # with no earlier tokens a chunk is plain causal; one query after the cache sees every key
+        ctx = ForwardContext(cos.to(x.dtype), sin_signed, cache, start, mask, causal=start == 0 and T > 1)
+        for i, layer in enumerate(self.model.layers):
+            x = layer(x, ctx, i)
+        if cache is not None:
+            cache.advance(T, None if positions is None else int(positions.max()) + 1)
+        if last_only:
+            x = x[:, -1:]
+        return self.lm_head(self.model.norm(x))
+
+    @torch.inference_mode()
+    def prefill(self, input_ids: torch.Tensor, cache: KVCache) -> torch.Tensor:
+        """Append a prompt chunk (B, T) to the cache; returns the last position's logits (B, V)."""
+        return self(input_ids, cache, last_only=True)[:, -1]
+
+    @torch.inference_mode()
+    def step(self, token: torch.Tensor | int, cache: KVCache) -> torch.Tensor:
+        """Append one token per batch row ((B,), (B, 1) or int) and return its logits (B, V)."""
+        if not isinstance(token, torch.Tensor):
+            token = torch.tensor([token], device=self.lm_head.weight.device)
+        return self(token.reshape(cache.batch, 1), cache)[:, -1]
+
+    def new_cache(self, batch: int = 1, max_tokens: int | None = None, dtype: torch.dtype | None = None) -> KVCache:
+        """A cache on this model's device (dtype: the model's on GPU, fp32 on CPU unless given)."""
+        device = self.lm_head.weight.device
+        if dtype is None:
+            dtype = torch.float32 if device.type == "cpu" else self.lm_head.weight.dtype
+        return KVCache(self.config, batch, max_tokens, device, dtype)
+
+    @torch.no_grad()
+    def set_decode_layout(self, enabled: bool = True) -> DoeTransformer:
+        """Store linear weights input-major and fuse q/k/v and gate/up (same names, shapes and values).
+
+        Decoding one token is a matrix-vector product per linear, bound by how fast the weights stream
+        from memory; on CPU BLAS streams an input-major [in, out] matrix several times faster than the
+        usual [out, in] one, and one wide product beats three narrow ones. Training and DDP want the
+        default layout, so this is opt-in (load_transformer turns it on; call again after `.to()`).
+        Converts one layer at a time: peak extra memory is one layer's weights.
+        """
+        for block in self.model.layers:
+            attn, mlp = block.self_attn, block.mlp
+            attn.fused = mlp.fused = None
+            for lin in (attn.q_proj, attn.k_proj, attn.v_proj, mlp.gate_proj, mlp.up_proj):
+                lin.weight.data = lin.weight.data.contiguous()  # own storage again, out of any old fusion
+                if lin.bias is not None:
+                    lin.bias.data = lin.bias.data.clone()
+            if enabled:
+                attn.fused = FusedLinears([attn.q_proj, attn.k_proj, attn.v_proj])
+                mlp.fused = FusedLinears([mlp.gate_proj, mlp.up_proj])
+        others = [m for b in self.model.layers for m in (b.self_attn.o_proj, b.mlp.down_proj)]
+        if self.lm_head.weight is not self.model.embed_tokens.weight:  # a tied table stays row-major for lookups
+            others.append(self.lm_head)
+        for lin in others:
+            lin.weight.data = lin.weight.data.t().contiguous().t() if enabled else lin.weight.data.contiguous()
+        return self
+
+    def no_decay_parameter_names(self) -> list[str]:
+        """Parameters to keep out of weight decay: norms (incl. qk-norm), biases and the embedding table."""
+        return [
+            name
+            for name, p in self.named_parameters()
+            if name == "model.embed_tokens.weight" or name.endswith(".bias") or "norm" in name or p.dim() < 2
+        ]
+
+    def num_parameters(self) -> int:
+        """Total parameter count."""
+        return sum(p.numel() for p in self.parameters())

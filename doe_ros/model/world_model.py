@@ -1,0 +1,520 @@
+"""DoeWorldModel (DESIGN.md contract): describe / answer / plan / imagine over a rolling camera stream.
+
+The live context is a `ContextStream`: one KV cache holding `BOS` and, per kept frame, its draw prompt +
+image block and (once the next frame has arrived) its plan block with the executed first waypoint. A call
+with frames [f1..f5] after [f0..f4] trims f0 from the front of the cache, appends f4's plan block (f5's
+ego_motion, or the model's own planned waypoint when that is None) and f5's image: nothing else is
+re-encoded. Task suffixes (description, answer, plan) are fed after the tip and truncated back, imagine
+runs in a fork, so generated tokens never pollute the live context.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from doe_ros.errors import UserError
+from doe_ros.model.action import ActionTokenizer, init_number_rows
+from doe_ros.model.checkpoint import is_hf_chameleon, load_config, load_transformer, save_transformer
+from doe_ros.model.config import DoeConfig
+from doe_ros.model.decode import (SampleSpec, VocabMasks, decode_plan, feed, generate_image, generate_text,
+                                  image_block_codes)
+from doe_ros.model.frame import Frame
+from doe_ros.model.image import check_image, fit_image
+from doe_ros.model.kv_cache import KVCache
+from doe_ros.model.sequence import SequenceBuilder, poses_to_steps
+from doe_ros.model.text import TextTokenizer
+from doe_ros.model.transformer import DoeTransformer, apply_rope
+from doe_ros.model.vocab import chameleon_layout
+from doe_ros.model.vq import VQGAN
+
+DOE_SECTION = "doe"       # our section of config.json (checkpoint.py keeps `transformer` beside it)
+VQ_DIR = "vq"             # VQGAN.save_pretrained folder inside a checkpoint
+TEXT_DIR = "text"         # TextTokenizer.save folder inside a checkpoint
+HF_TOKENIZER_DIR = "tokenizer"  # Lumina/Doe-1: tokenizer/{text_tokenizer.json, vqgan.yaml, vqgan.ckpt}
+
+
+# ---------------------------------------------------------------------------------------------------
+# The rolling context
+
+
+@dataclass
+class FrameEntry:
+    """One frame in the live context: its tokens, and what the model said about it (cached)."""
+
+    stamp_ns: int
+    codes: torch.Tensor                 # (h, w) VQ codes of the fitted image
+    prompt_ids: list[int]               # the draw prompt + SEP it was encoded with
+    image_ids: list[int]                # image block + SEP
+    plan_ids: list[int] | None = None   # plan prompt + plan block + SEP, once appended
+    description_ids: list[int] | None = None   # generated description + SEP
+    action_ids: list[int] | None = None        # generated action-in-words + SEP
+    plan: np.ndarray | None = None      # the model's (p, 3) cumulative plan for this frame
+    first_wp: np.ndarray | None = None  # waypoint 1 of that plan (the motion it would execute)
+
+    @property
+    def ids(self) -> list[int]:
+        """This frame's tokens as held in the cache."""
+        return self.prompt_ids + self.image_ids + (self.plan_ids or [])
+
+    @property
+    def length(self) -> int:
+        """Tokens of this frame in the cache."""
+        return len(self.prompt_ids) + len(self.image_ids) + len(self.plan_ids or [])
+
+
+@dataclass
+class ContextStream:
+    """The KV-cached context of a camera stream: cache + per-frame token spans keyed by stamp_ns."""
+
+    cache: KVCache
+    frames: list[FrameEntry] = field(default_factory=list)
+    bos_kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None  # BOS's un-rotated K/V per layer
+
+    @property
+    def stamps(self) -> list[int]:
+        """Stamps of the frames held, oldest first."""
+        return [f.stamp_ns for f in self.frames]
+
+    @property
+    def pending(self) -> FrameEntry | None:
+        """The latest frame (its plan block waits for the next frame's ego_motion)."""
+        return self.frames[-1] if self.frames else None
+
+
+@dataclass
+class CallStats:
+    """What one call cost: tokens appended to the live context vs reused, task tokens, timings (ms)."""
+
+    task: str = ""
+    frames_encoded: int = 0
+    tokens_encoded: int = 0   # appended to the live context (images, plan blocks, BOS)
+    tokens_reused: int = 0    # live-context tokens kept from earlier calls
+    tokens_trimmed: int = 0   # dropped from the front (frames older than history_frames)
+    tokens_prompt: int = 0    # task suffix fed after the tip (prompts, cached answers)
+    tokens_generated: int = 0
+    description_cached: bool = False
+    rebuilt: bool = False
+    vq_ms: float = 0.0
+    context_ms: float = 0.0
+    task_ms: float = 0.0
+    total_ms: float = 0.0
+
+    def to_dict(self) -> dict:
+        """Plain dict (for /diagnostics and benchmarks)."""
+        return dict(self.__dict__)
+
+
+# ---------------------------------------------------------------------------------------------------
+# A small built-in corpus for the random-init BPE (the trained model ships its own tokenizer)
+
+_OBJECTS = ["car", "truck", "bus", "van", "motorcycle", "vehicle"]
+_COLORS = ["white", "black", "red", "blue", "grey", "silver"]
+_LANES = ["left", "right", "same", "adjacent", "middle"]
+_ACTIONS = ["keep the lane", "slow down", "accelerate", "change to the left lane",
+            "change to the right lane", "stop", "turn left", "turn right", "yield", "follow the lead vehicle"]
+
+
+def builtin_corpus() -> list[str]:
+    """Templated driving sentences (descriptions, QA, actions) with numbers, for training a small BPE."""
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(400):
+        o, c, lane = _OBJECTS[i % 6], _COLORS[(i // 6) % 6], _LANES[i % 5]
+        d, v = round(float(rng.uniform(2, 80)), 2), round(float(rng.uniform(0, 35)), 1)
+        a = _ACTIONS[i % len(_ACTIONS)]
+        out += [
+            f"The ego vehicle is driving on a highway with {1 + i % 4} lanes at {v} m/s.",
+            f"A {c} {o} is in the {lane} lane, {d} m ahead, moving at {v} m/s.",
+            f"There is a {o} at ({d}, {-d / 10:.2f}) that may affect the ego vehicle.",
+            f"What should the ego vehicle do? It should {a}.",
+            f"If the ego vehicle follows the trajectory, it will be safe. The road ahead is clear.",
+            f"Is there a collision risk with the {o} in front? No, the distance is {d} meters.",
+            f"The ego car should {a} because the {o} ahead is slowing down.",
+            f"The traffic is light, the weather is clear and the lane markings are visible.",
+        ]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# The model
+
+
+class DoeWorldModel:
+    """Doe-1 style world model over a camera stream (see DESIGN.md for the contract)."""
+
+    def __init__(self, config: DoeConfig, transformer: DoeTransformer, vq: VQGAN, text: TextTokenizer):
+        self.config = config
+        self.transformer = transformer.eval()
+        self.vq = vq.eval()
+        self.text = text
+        self.layout = config.layout
+        self.action = ActionTokenizer(config.action, self.layout)
+        self.builder = SequenceBuilder(config, self.layout, text, self.action)
+        self.device = transformer.lm_head.weight.device
+        self.masks = VocabMasks(self.layout, transformer.config.vocab_size, self.device)
+        self.stream = ContextStream(self.transformer.new_cache())
+        self.last_stats = CallStats()
+        self.totals: dict[str, float] = {}
+        self._lock = threading.RLock()  # one DriveSession may call from several callback groups
+
+    # ------------------------------------------------------------------ construction and files
+    @classmethod
+    def random_init(cls, config: DoeConfig | None = None, seed: int = 0,
+                    corpus: Sequence[str] | None = None) -> DoeWorldModel:
+        """A real, untrained model; its BPE is trained on `corpus` (default `builtin_corpus()`); deterministic."""
+        config = config or DoeConfig.builtin()
+        if config.layout.name != "compact":
+            raise UserError(f"random_init needs a compact-layout config, got {config.layout.name!r}")
+        torch.manual_seed(seed)
+        text = TextTokenizer.train(list(corpus) if corpus is not None else builtin_corpus(), min(config.text_vocab_size, config.layout.text_count),
+                                   config.layout, config.action)
+        vq = VQGAN(config.vq)
+        transformer = DoeTransformer(config.transformer)
+        init_number_rows(transformer.model.embed_tokens, config.layout, config.action)
+        return cls(config, transformer, vq, text)
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu",
+                        dtype: torch.dtype | None = None) -> DoeWorldModel:
+        """Our folder (config.json `doe` section) or an HF Chameleon / Lumina-mGPT / Doe-1 folder."""
+        folder = Path(path)
+        cfg = load_config(folder)
+        transformer, tcfg = load_transformer(folder, device, dtype)
+        if DOE_SECTION in cfg:
+            config = DoeConfig.from_dict(cfg[DOE_SECTION]).with_changes(transformer=tcfg)
+            vq = VQGAN.from_pretrained(folder / VQ_DIR, device=device)
+            text = TextTokenizer.load(folder / TEXT_DIR, config.layout)
+        elif is_hf_chameleon(cfg):
+            tok = folder / HF_TOKENIZER_DIR
+            files = {n: tok / n for n in ("text_tokenizer.json", "vqgan.yaml", "vqgan.ckpt")}
+            missing = [str(p) for p in files.values() if not p.is_file()]
+            if missing:
+                raise UserError(f"Chameleon checkpoint {folder}: missing {', '.join(missing)} "
+                                f"(Meta's tokenizer files, expected in {tok})")
+            layout = chameleon_layout(files["text_tokenizer.json"])
+            vq = VQGAN.from_chameleon(files["vqgan.ckpt"], files["vqgan.yaml"]).to(device)
+            config = DoeConfig.doe1(layout, tcfg, vq.cfg)
+            text = TextTokenizer.from_chameleon(files["text_tokenizer.json"], layout, config.action)
+        else:
+            raise UserError(f"checkpoint {folder}: config.json has neither a '{DOE_SECTION}' section nor "
+                            f"model_type 'chameleon'")
+        return cls(config, transformer, vq, text)
+
+    def save_pretrained(self, path: str | Path) -> Path:
+        """Write config.json (`doe` + `transformer` sections), model.safetensors, vq/ and text/."""
+        folder = Path(path)
+        save_transformer(folder, self.transformer, {DOE_SECTION: self.config.to_dict()})
+        self.vq.save_pretrained(folder / VQ_DIR)
+        self.text.save(folder / TEXT_DIR)
+        return folder
+
+    # ------------------------------------------------------------------ public tasks
+    def describe(self, frames: Sequence[Frame]) -> str:
+        """Perception: a description of the latest frame (cached per frame)."""
+        with self._lock:
+            stats = self._begin("describe")
+            entry = self._sync(frames, stats)
+            t0 = time.perf_counter()
+            tip = self.stream.cache.length
+            try:
+                ids = self._description(entry, stats)
+            finally:
+                self.stream.cache.truncate(tip)
+            stats.task_ms = _ms(t0)
+            self._end(stats)
+            return self._text(ids)
+
+    def answer(self, frames: Sequence[Frame], question: str) -> str:
+        """Visual QA about the latest frame (after its description, as in Doe-1's QA turns)."""
+        if not isinstance(question, str) or not question.strip():
+            raise ValueError(f"question: expected a non-empty str, got {question!r}")
+        with self._lock:
+            stats = self._begin("answer")
+            entry = self._sync(frames, stats)
+            t0 = time.perf_counter()
+            tip = self.stream.cache.length
+            try:
+                self._description(entry, stats)
+                logits = self._feed_task(self.builder.encode_text(question.strip()) + [self.layout.sep], stats)
+                s = self.config.sampling
+                ids, _ = generate_text(self.transformer, self.stream.cache, logits, self.masks,
+                                       SampleSpec(s.answer_temperature, s.answer_top_k), s.max_text_tokens,
+                                       self._generator())
+                stats.tokens_generated += len(ids)
+            finally:
+                self.stream.cache.truncate(tip)
+            stats.task_ms = _ms(t0)
+            self._end(stats)
+            return self._text(ids)
+
+    def plan(self, frames: Sequence[Frame]) -> np.ndarray:
+        """Planning: (p, 3) cumulative poses (x, y, yaw) at +0.5 s .. +p*0.5 s in the latest ego frame."""
+        with self._lock:
+            stats = self._begin("plan")
+            entry = self._sync(frames, stats)
+            t0 = time.perf_counter()
+            plan = self._plan_tip(entry, stats)
+            stats.task_ms = _ms(t0)
+            self._end(stats)
+            return plan.copy()
+
+    def imagine(self, frames: Sequence[Frame], actions: np.ndarray) -> list[np.ndarray]:
+        """Prediction: one imagined frame (config size, uint8 RGB) per waypoint of `actions` (k, 3) cumulative."""
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.ndim != 2 or actions.shape[1] != 3 or len(actions) == 0 or not np.all(np.isfinite(actions)):
+            raise ValueError(f"actions: expected a finite (k, 3) array of cumulative poses, got shape {actions.shape}")
+        with self._lock:
+            stats = self._begin("imagine")
+            self._sync(frames, stats)
+            t0 = time.perf_counter()
+            cache = self.stream.cache.fork()  # what-if: the live context stays untouched
+            s, h_w = self.config.sampling, self.config.grid
+            gen = self._generator()
+            b = self.builder
+            images = []
+            for motion in poses_to_steps(actions):
+                ids = (b.prompt_ids(self.config.prompts.plan) + b.plan_block_ids(motion)
+                       + b.prompt_ids(b.draw_prompt(False)))
+                stats.tokens_prompt += len(ids)
+                logits = feed(self.transformer, cache, ids)
+                block, _ = generate_image(self.transformer, cache, logits, self.masks, h_w[0], h_w[1],
+                                          self.config.size_token_unit,
+                                          SampleSpec(s.image_temperature, s.image_top_k), s.cfg_scale, gen)
+                stats.tokens_generated += len(block)
+                codes = image_block_codes(block, self.layout, self.config.size_token_unit)
+                images.append(self._decode_image(codes))
+            stats.task_ms = _ms(t0)
+            self._end(stats)
+            return images
+
+    def reset(self) -> None:
+        """Forget the live context (the next call encodes all its frames)."""
+        with self._lock:
+            self.stream = ContextStream(self.transformer.new_cache())
+
+    def next_token_logits(self) -> torch.Tensor:
+        """Logits after the live context's last token, computed in a fork (diagnostics and tests)."""
+        with self._lock:
+            cache = self.stream.cache.fork()
+            cache.truncate(cache.length - 1)
+            last = self._live_ids()[-1]
+            return feed(self.transformer, cache, [last]).float().cpu()
+
+    # ------------------------------------------------------------------ the stream
+    def _begin(self, task: str) -> CallStats:
+        stats = CallStats(task=task)
+        stats._t0 = time.perf_counter()  # type: ignore[attr-defined]
+        return stats
+
+    def _end(self, stats: CallStats) -> None:
+        stats.total_ms = _ms(stats._t0)  # type: ignore[attr-defined]
+        del stats._t0  # type: ignore[attr-defined]
+        self.last_stats = stats
+        for k, v in stats.to_dict().items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                self.totals[k] = self.totals.get(k, 0) + v
+        self.totals["calls"] = self.totals.get("calls", 0) + 1
+
+    def _check_frames(self, frames: Sequence[Frame]) -> list[Frame]:
+        """Validate frames (ValueError naming what is wrong) and keep the last history_frames."""
+        if isinstance(frames, Frame):
+            frames = [frames]
+        frames = list(frames)
+        if not frames:
+            raise ValueError("frames: expected at least one Frame, got none")
+        for i, f in enumerate(frames):
+            if not isinstance(f, Frame):
+                raise ValueError(f"frames[{i}]: expected doe_ros.model.Frame, got {type(f).__name__}")
+            check_image(f.image, f"frames[{i}].image")
+            if f.ego_motion is not None:
+                m = np.asarray(f.ego_motion, dtype=np.float64)
+                if m.shape != (3,) or not np.all(np.isfinite(m)):
+                    raise ValueError(f"frames[{i}].ego_motion: expected a finite (3,) array or None, got {m}")
+        stamps = [int(f.stamp_ns) for f in frames]
+        if any(b <= a for a, b in zip(stamps, stamps[1:])):
+            raise ValueError(f"frames: stamps must increase strictly (oldest first), got {stamps}")
+        return frames[-self.config.history_frames:]
+
+    def _sync(self, frames: Sequence[Frame], stats: CallStats) -> FrameEntry:
+        """Bring the live context to exactly `frames` (last history_frames), reusing what it already holds."""
+        frames = self._check_frames(frames)
+        t0 = time.perf_counter()
+        st = self.stream
+        want = [int(f.stamp_ns) for f in frames]
+        have = st.stamps
+        keep_from = None
+        if have and want[0] in have:
+            i = have.index(want[0])
+            tail = have[i:]
+            if len(tail) <= len(want) and want[:len(tail)] == tail:
+                keep_from = i
+        if keep_from is None:
+            self.stream = st = ContextStream(st.cache)
+            st.cache.reset()
+            keep_from = 0
+        new = frames[len(st.frames) - keep_from:]
+        if keep_from:
+            self._trim(keep_from, stats)
+        stats.tokens_reused = st.cache.length
+        # the absolute position must stay where the fp32 RoPE table is exact: re-encode from BOS
+        need = len(new) * 2 * self.config.image_block_len() + 64  # upper bound of what `new` appends
+        if st.frames and st.cache.position + need > self.config.rebuild_position:
+            self._rebuild(stats)
+        for f in new:
+            self._append(f, stats)
+        stats.context_ms = _ms(t0)
+        return st.frames[-1]
+
+    def _append(self, frame: Frame, stats: CallStats) -> None:
+        """Encode one new frame: the previous frame's plan block, then this frame's draw prompt + image."""
+        st = self.stream
+        b = self.builder
+        t0 = time.perf_counter()
+        codes = self._encode_image(frame.image)  # first: a failure here leaves the stream as it was
+        stats.vq_ms += _ms(t0)
+        entry = FrameEntry(int(frame.stamp_ns), codes, b.prompt_ids(b.draw_prompt(first=not st.frames)),
+                           b.image_block_ids(codes) + [self.layout.sep])
+        ids = entry.prompt_ids + entry.image_ids
+        if not st.frames:
+            st.cache.reset()
+            feed(self.transformer, st.cache, [self.layout.bos])
+            # BOS sits at position 0, so its cached keys are un-rotated: keep them to re-place BOS on trims
+            st.bos_kv = [(k[:, :, :1].clone(), v[:, :, :1].clone())
+                         for k, v in zip(st.cache.keys, st.cache.values)]
+            stats.tokens_encoded += 1
+        else:
+            prev = st.pending
+            if frame.ego_motion is not None:
+                first = np.asarray(frame.ego_motion, dtype=np.float64)
+            else:  # unknown motion: assume the model executed its own first waypoint
+                if prev.first_wp is None:
+                    self._plan_tip(prev, stats)
+                first = prev.first_wp
+            prev.plan_ids = b.prompt_ids(self.config.prompts.plan) + b.plan_block_ids(first)
+            ids = prev.plan_ids + ids  # one prefill for the previous plan block and this image
+        feed(self.transformer, st.cache, ids)
+        st.frames.append(entry)
+        stats.frames_encoded += 1
+        stats.tokens_encoded += len(ids)
+
+    def _trim(self, n_frames: int, stats: CallStats) -> None:
+        """Drop the oldest frames from the front of the cache, keeping BOS just before the new first frame."""
+        st = self.stream
+        dropped = st.frames[:n_frames]
+        n = sum(f.length for f in dropped)
+        cache = st.cache
+        # the kept tokens start at this absolute position; BOS goes into the slot just before them
+        first_kept = cache.position - (cache.length - 1 - n)
+        cache.trim_front(n)
+        cos, sin = self.transformer.rotary.table(first_kept, cache.device)
+        c, s = cos[first_kept - 1], sin[first_kept - 1]
+        for layer, (k, v) in enumerate(st.bos_kv):
+            cache.write(layer, 0, apply_rope(k.float(), c, s).to(cache.dtype), v)
+        st.frames = st.frames[n_frames:]
+        stats.tokens_trimmed += n
+
+    def _rebuild(self, stats: CallStats) -> None:
+        """Re-encode the kept frames from a fresh BOS (positions restart at 0)."""
+        st = self.stream
+        b = self.builder
+        st.cache.reset()
+        ids = [self.layout.bos]
+        for i, f in enumerate(st.frames):
+            f.prompt_ids = b.prompt_ids(b.draw_prompt(first=i == 0))
+            ids += f.ids
+        feed(self.transformer, st.cache, ids)
+        st.bos_kv = [(k[:, :, :1].clone(), v[:, :, :1].clone()) for k, v in zip(st.cache.keys, st.cache.values)]
+        stats.tokens_encoded += len(ids)
+        stats.tokens_reused = 0
+        stats.rebuilt = True
+
+    def _live_ids(self) -> list[int]:
+        """The live context's token ids as held in the cache (BOS + frames)."""
+        ids = [self.layout.bos]
+        for f in self.stream.frames:
+            ids += f.ids
+        return ids
+
+    # ------------------------------------------------------------------ task pieces (run at the tip)
+    def _feed_task(self, ids: list[int], stats: CallStats) -> torch.Tensor:
+        stats.tokens_prompt += len(ids)
+        return feed(self.transformer, self.stream.cache, ids)
+
+    def _description(self, entry: FrameEntry, stats: CallStats) -> list[int]:
+        """Feed the describe turn at the tip: the cached description, or a newly generated one."""
+        prompt = self.builder.prompt_ids(self.config.prompts.describe)
+        if entry.description_ids is not None:
+            stats.description_cached = True
+            self._feed_task(prompt + entry.description_ids, stats)
+            return entry.description_ids
+        logits = self._feed_task(prompt, stats)
+        s = self.config.sampling
+        ids, _ = generate_text(self.transformer, self.stream.cache, logits, self.masks,
+                               SampleSpec(s.describe_temperature, s.describe_top_k), s.max_text_tokens,
+                               self._generator())
+        stats.tokens_generated += len(ids)
+        entry.description_ids = ids
+        return ids
+
+    def _plan_tip(self, entry: FrameEntry, stats: CallStats) -> np.ndarray:
+        """Plan for the frame at the tip (description, action in words, waypoint 1, masks); cached."""
+        if entry.plan is not None:
+            return entry.plan
+        cache = self.stream.cache
+        tip = cache.length
+        try:
+            self._description(entry, stats)
+            prompt = self.builder.prompt_ids(self.config.prompts.action)
+            if entry.action_ids is not None:
+                self._feed_task(prompt + entry.action_ids, stats)
+            else:
+                logits = self._feed_task(prompt, stats)
+                s = self.config.sampling
+                entry.action_ids, _ = generate_text(
+                    self.transformer, cache, logits, self.masks, SampleSpec(s.answer_temperature, s.answer_top_k),
+                    s.max_text_tokens, self._generator())
+                stats.tokens_generated += len(entry.action_ids)
+            logits = self._feed_task(self.builder.prompt_ids(self.config.prompts.plan), stats)
+            ids = decode_plan(self.transformer, cache, logits, self.masks, self.builder.mask_ids())
+            stats.tokens_generated += len(ids)
+        finally:
+            cache.truncate(tip)
+        values = self.action.decode_plan(ids)
+        entry.first_wp = values[0].copy()
+        entry.plan = self.builder.decode_blocks(values)
+        return entry.plan
+
+    # ------------------------------------------------------------------ helpers
+    def _generator(self) -> torch.Generator:
+        """A fresh CPU generator per call: the same inputs give the same samples."""
+        return torch.Generator().manual_seed(int(self.config.sampling.seed))
+
+    def _text(self, ids: list[int]) -> str:
+        body = [i for i in ids if i != self.layout.sep]
+        return self.text.decode(body).strip()
+
+    @torch.inference_mode()
+    def _encode_image(self, image: np.ndarray) -> torch.Tensor:
+        """Any camera frame -> (h, w) VQ codes of the config-size fitted image."""
+        fitted = fit_image(image, self.config.image_width, self.config.image_height)
+        codes = torch.as_tensor(self.vq.encode(fitted)).long().cpu()
+        if codes.shape != self.config.grid:
+            raise ValueError(f"VQ grid {tuple(codes.shape)} does not match the config grid {self.config.grid}")
+        return codes
+
+    @torch.inference_mode()
+    def _decode_image(self, codes: torch.Tensor) -> np.ndarray:
+        img = self.vq.decode(codes)
+        img = img.cpu().numpy() if isinstance(img, torch.Tensor) else np.asarray(img)
+        return np.ascontiguousarray(img.astype(np.uint8, copy=False))
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0

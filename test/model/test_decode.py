@@ -1,0 +1,168 @@
+"""Constrained decoding (doe_ros/model/decode.py) over a tiny random transformer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from doe_ros.model.action import ActionTokenizer
+from doe_ros.model.config import DoeConfig
+from doe_ros.model.decode import (GREEDY, ImageGrammar, SampleSpec, TextGrammar, Trace, VocabMasks, decode_plan, feed,
+                                  generate, generate_image, generate_text, guided_scores, image_block_codes)
+from doe_ros.model.transformer import DoeTransformer
+
+CFG = DoeConfig.tiny()
+LAY = CFG.layout
+H, W = CFG.grid
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Single-threaded torch: on a shared 2-core box, OpenMP barriers make tiny ops ~10x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+
+@pytest.fixture(scope="module")
+def model() -> DoeTransformer:
+    torch.manual_seed(0)
+    m = DoeTransformer(CFG.transformer).eval()
+    with torch.no_grad():  # larger weights than the 0.02 init, so logits are far from uniform
+        for p in m.parameters():
+            if p.dim() > 1:
+                p.normal_(0, 0.3)
+    return m
+
+
+@pytest.fixture(scope="module")
+def masks() -> VocabMasks:
+    return VocabMasks(LAY, CFG.transformer.vocab_size)
+
+
+def _context(model, seed: int = 0, n: int = 24):
+    """A cache holding BOS + some random text/image ids, and the next-token logits."""
+    g = torch.Generator().manual_seed(seed)
+    ids = [LAY.bos] + torch.randint(LAY.text_start, LAY.text_start + 200, (n,), generator=g).tolist() + [LAY.sep]
+    cache = model.new_cache()
+    return cache, feed(model, cache, ids), ids
+
+
+def _check_block(block: list[int], h: int, w: int):
+    assert block[:3] == [LAY.boi, LAY.size_token(h), LAY.size_token(w)]
+    assert block[-2:] == [LAY.eoi, LAY.sep]
+    body = torch.tensor(block[3:-2])
+    assert body.numel() == h * (w + 1)
+    rows = body.view(h, w + 1)
+    assert bool((rows[:, -1] == LAY.img_newline).all())
+    assert bool(LAY.is_image_code(rows[:, :-1]).all())
+
+
+@pytest.mark.parametrize("cfg_scale", [1.0, 3.0])
+def test_image_blocks_are_well_formed(model, masks, cfg_scale):
+    for seed in range(2):
+        cache, logits, ids = _context(model, seed)
+        block, _ = generate_image(model, cache, logits, masks, H, W, 1, SampleSpec(1.0, 0), cfg_scale,
+                                  torch.Generator().manual_seed(seed))
+        _check_block(block, H, W)
+        assert cache.length == len(ids) + len(block)  # the whole block is in the cache
+        codes = image_block_codes(block, LAY)
+        assert codes.shape == (H, W) and int(codes.max()) < LAY.n_image_codes
+
+
+def test_sampled_image_size_follows_size_tokens(model, masks):
+    cache, logits, _ = _context(model, 3)
+    grammar = ImageGrammar(masks)  # h, w not given: the model picks the size tokens
+    block, _ = generate(model, cache, logits, grammar, SampleSpec(1.0, 0), torch.Generator().manual_seed(0))
+    h, w = block[1] - LAY.size_token_base, block[2] - LAY.size_token_base
+    assert h >= 1 and w >= 1
+    _check_block(block, h, w)
+
+
+def test_plan_decodes_to_p_waypoints_and_reads_the_right_logits(model, masks):
+    act = ActionTokenizer(CFG.action, LAY)
+    cache, logits, ctx = _context(model, 1)
+    mask_ids = act.mask_ids(CFG.horizon - 1)
+    ids = decode_plan(model, cache, logits, masks, mask_ids)
+    plan = act.decode_plan(ids)  # strict: BOA/EOA anchors and bin ranges checked
+    assert plan.shape == (CFG.horizon, 3) and np.all(np.isfinite(plan))
+    assert cache.length == len(ctx) + 5 + len(mask_ids) + 1
+    # the same waypoints from one uncached forward pass over context + wp1 + masks + SEP: the logits at
+    # positions [-27:-2] (the EOA and the first 24 masks) predict waypoints 2..6
+    full = ctx + ids[:5] + mask_ids + [LAY.sep]
+    with torch.no_grad():
+        out = model(torch.tensor([full]))[0]
+    read = out[-len(mask_ids) - 2:-2]
+    for j in range(len(mask_ids)):
+        slot = j % 5
+        if slot in (1, 2):
+            assert ids[5 + j] == int(read[j].masked_fill(~masks.xy, -1e9).argmax())
+        elif slot == 3:
+            assert ids[5 + j] == int(read[j].masked_fill(~masks.yaw, -1e9).argmax())
+    # waypoint 1 is the constrained greedy choice at each of its positions
+    n = len(ctx)
+    assert ids[1] == int(out[n].masked_fill(~masks.xy, -1e9).argmax())
+    assert ids[2] == int(out[n + 1].masked_fill(~masks.xy, -1e9).argmax())
+    assert ids[3] == int(out[n + 2].masked_fill(~masks.yaw, -1e9).argmax())
+
+
+def test_text_stops_at_sep_and_has_no_image_or_action_ids(model, masks):
+    for seed in range(3):
+        cache, logits, _ = _context(model, seed)
+        ids, _ = generate_text(model, cache, logits, masks, SampleSpec(1.0, 0), 20,
+                               torch.Generator().manual_seed(seed))
+        assert ids[-1] == LAY.sep and LAY.sep not in ids[:-1] and len(ids) <= 21
+        t = torch.tensor(ids)
+        assert not bool(LAY.is_image_code(t).any())
+        assert not bool(masks.action_only[t].any())
+        assert not bool(masks.size_tokens[t].any())
+    cache, logits, _ = _context(model, 0)
+    ids, _ = generate_text(model, cache, logits, masks, GREEDY, 3)
+    assert len(ids) <= 4 and ids[-1] == LAY.sep  # SEP forced after max_tokens
+
+
+def test_seeded_sampling_is_reproducible(model, masks):
+    def run(seed):
+        cache, logits, _ = _context(model, 5)
+        block, _ = generate_image(model, cache, logits, masks, H, W, 1, SampleSpec(1.0, 8), 1.0,
+                                  torch.Generator().manual_seed(seed))
+        return block
+
+    assert run(7) == run(7)
+    assert run(7) != run(8)
+
+
+def test_cfg_changes_scores_only_inside_images(model, masks):
+    # text: guidance is never applied, whatever the scale
+    traces = []
+    for scale in (1.0, 3.0):
+        cache, logits, _ = _context(model, 2)
+        tr = Trace.empty()
+        generate(model, cache, logits, TextGrammar(masks, 10), GREEDY, cfg_scale=scale, trace=tr)
+        traces.append(tr)
+    assert len(traces[0].scores) == len(traces[1].scores)
+    assert all(torch.equal(a, b) for a, b in zip(traces[0].scores, traces[1].scores))
+    # image: the first code step's scores are g * (cond - uncond) + uncond, uncond = from BOI onward only
+    cache, logits, ctx = _context(model, 2)
+    tr = Trace.empty()
+    generate_image(model, cache, logits, masks, H, W, 1, GREEDY, 3.0, trace=tr)
+    assert tr.kinds and set(tr.kinds) == {"ImageGrammar"}
+    assert len(tr.scores) == H * W  # only code steps are sampled; newline/EOI are forced
+    c2 = model.new_cache()
+    cond = feed(model, c2, ctx + [LAY.boi, LAY.size_token(H), LAY.size_token(W)]).float()
+    uncond = feed(model, model.new_cache(), [LAY.boi, LAY.size_token(H), LAY.size_token(W)]).float()
+    assert torch.allclose(tr.scores[0], guided_scores(cond, uncond, 3.0), atol=1e-4)
+    assert not torch.allclose(tr.scores[0], cond, atol=1e-3)
+    assert guided_scores(cond, uncond, 1.0) is cond
+
+
+def test_image_block_codes_rejects_malformed_blocks():
+    good = [LAY.boi, LAY.size_token(1), LAY.size_token(2), LAY.image_code_ids[0], LAY.image_code_ids[1],
+            LAY.img_newline, LAY.eoi]
+    assert image_block_codes(good, LAY).tolist() == [[0, 1]]
+    with pytest.raises(ValueError, match="newline"):
+        image_block_codes(good[:5] + [LAY.image_code_ids[2], LAY.eoi], LAY)
+    with pytest.raises(ValueError, match="BOI"):
+        image_block_codes(good[1:], LAY)

@@ -1,0 +1,226 @@
+"""Doe-1 sequence format and loss (doe_ros/model/sequence.py) on the tiny config."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from doe_ros.model.action import ActionTokenizer
+from doe_ros.model.config import DoeConfig
+from doe_ros.model.sequence import (IGNORE, SeqFrame, SequenceBuilder, collate, compose, doe_loss, poses_to_steps,
+                                    relative, steps_to_poses)
+from doe_ros.model.text import TextTokenizer
+
+CORPUS = ["A white car is 12 m ahead in the left lane.", "Keep the lane and slow down.",
+          "Is it safe to turn left? Yes, the road is clear."] * 30
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Single-threaded torch: on a shared 2-core box, OpenMP barriers make tiny ops ~10x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+
+def _builder(encoding: str = "per_step") -> SequenceBuilder:
+    cfg = DoeConfig.tiny().with_changes(plan_encoding=encoding)
+    text = TextTokenizer.train(CORPUS, 300, cfg.layout, cfg.action)
+    return SequenceBuilder(cfg, cfg.layout, text, ActionTokenizer(cfg.action, cfg.layout))
+
+
+@pytest.fixture(scope="module")
+def builder() -> SequenceBuilder:
+    return _builder()
+
+
+def _plan(v: float = 8.0, yaw_rate: float = 0.05) -> np.ndarray:
+    """A curving constant-speed plan: cumulative poses at 0.5 s steps."""
+    return steps_to_poses(np.tile([v * 0.5, 0.0, yaw_rate], (6, 1)))
+
+
+def _frames(builder: SequenceBuilder, n: int = 3, seed: int = 0) -> list[SeqFrame]:
+    g = torch.Generator().manual_seed(seed)
+    h, w = builder.config.grid
+    out = []
+    for i in range(n):
+        out.append(SeqFrame(
+            image_codes=torch.randint(0, builder.layout.n_image_codes, (h, w), generator=g),
+            description=f"A car is {10 + i} m ahead.", qa=[("Is it safe?", "Yes, keep the lane.")],
+            action_text="Keep the lane.", plan=_plan(8.0 + i),
+            ego_motion=None if i == 0 else np.array([4.0 + 0.1 * i, 0.05, 0.02])))
+    return out
+
+
+def _spans(seq, kind):
+    return [s for s in seq.spans if s.kind == kind]
+
+
+def test_se2_helpers_round_trip():
+    poses = _plan(10.0, 0.1)
+    steps = poses_to_steps(poses)
+    np.testing.assert_allclose(steps, np.tile([5.0, 0.0, 0.1], (6, 1)), atol=1e-12)
+    np.testing.assert_allclose(steps_to_poses(steps), poses, atol=1e-12)
+    a, b = np.array([1.0, 2.0, 0.3]), np.array([4.0, -1.0, -2.9])
+    np.testing.assert_allclose(compose(a, relative(a, b)), b, atol=1e-12)
+    assert -math.pi <= compose(np.array([0, 0, 3.0]), np.array([0, 0, 0.5]))[2] < math.pi
+
+
+def test_plan_sequence_format(builder):
+    frames = _frames(builder)
+    seq = builder.plan(frames)
+    lay, cfg = builder.layout, builder.config
+    assert seq.ids[0] == lay.bos and seq.ids.count(lay.bos) == 1
+    assert seq.labels[0] == IGNORE
+    # every turn (all spans but BOS) ends with exactly one SEP, and SEPs occur nowhere else
+    turns = [s for s in seq.spans if s.kind != "bos"]
+    for s in turns:
+        assert seq.ids[s.end - 1] == lay.sep
+        assert lay.sep not in seq.ids[s.start:s.end - 1]
+    assert seq.ids.count(lay.sep) == len(turns)
+    # history frames: draw prompt, image, plan prompt, plan; last frame adds description and action turns
+    kinds = [(s.frame, s.kind) for s in turns]
+    assert kinds == [(0, "prompt"), (0, "image"), (0, "prompt"), (0, "plan"),
+                     (1, "prompt"), (1, "image"), (1, "prompt"), (1, "plan"),
+                     (2, "prompt"), (2, "image"), (2, "prompt"), (2, "description"), (2, "prompt"),
+                     (2, "action"), (2, "prompt"), (2, "plan")]
+    first_prompt = builder.encode_text(cfg.prompts.first_image)
+    next_prompt = builder.encode_text(cfg.prompts.next_image)
+    assert seq.ids[1:1 + len(first_prompt)] == first_prompt
+    s = turns[4]
+    assert seq.ids[s.start:s.end - 1] == next_prompt
+
+
+def test_image_block_structure(builder):
+    frames = _frames(builder)
+    seq = builder.plan(frames)
+    lay = builder.layout
+    h, w = builder.config.grid
+    for s, frame in zip(_spans(seq, "image"), frames):
+        block = seq.ids[s.start:s.end]
+        assert len(block) == builder.config.image_block_len() + 1  # + the turn's SEP
+        assert block[:3] == [lay.boi, lay.size_token(h), lay.size_token(w)]
+        assert block[-2:] == [lay.eoi, lay.sep]
+        rows = torch.tensor(block[3:-2]).view(h, w + 1)
+        assert bool((rows[:, -1] == lay.img_newline).all())
+        assert torch.equal(lay.ids_to_codes(rows[:, :-1]), frame.image_codes)
+
+
+def test_labels_only_on_answers(builder):
+    seq = builder.plan(_frames(builder))
+    for s in seq.spans:
+        labels, ids = seq.labels[s.start:s.end], seq.ids[s.start:s.end]
+        if s.kind in ("bos", "prompt", "image") or s.frame < 2:
+            assert all(v == IGNORE for v in labels), s  # prompts and context frames are never targets
+        elif s.kind in ("description", "action"):
+            assert labels == ids and all(w == 1.0 for w in seq.weights[s.start:s.end])
+    assert all((w == 0.0) == (v == IGNORE) for w, v in zip(seq.weights, seq.labels))
+
+
+def test_plan_block_masks_and_targets(builder):
+    frames = _frames(builder)
+    seq = builder.plan(frames)
+    lay, act = builder.layout, builder.action
+    s = _spans(seq, "plan")[-1]
+    ids, labels, weights = seq.ids[s.start:s.end], seq.labels[s.start:s.end], seq.weights[s.start:s.end]
+    p = builder.config.horizon
+    assert len(ids) == 5 * p + 1
+    enc = poses_to_steps(frames[-1].plan)  # the tiny config encodes plans per step
+    assert ids[:5] == act.encode_waypoint(enc[0])
+    assert ids[5:-1] == [lay.mask_base + i for i in range(p - 1) for _ in range(5)]
+    assert ids[-1] == lay.sep
+    # input = mask ids, target = the real tokens of waypoints 2..p (parallel prediction, eq. 6)
+    assert labels[:-1] == act.encode_plan(enc)
+    assert labels[-1] == lay.sep
+    assert weights[:-1] == [5.0] * (5 * p) and weights[-1] == 1.0
+    # history frames carry the executed motion (= the next frame's ego_motion) + masks, unlabelled
+    for hs, nxt in zip(_spans(seq, "plan")[:-1], frames[1:]):
+        assert seq.ids[hs.start:hs.start + 5] == act.encode_waypoint(nxt.ego_motion)
+        assert seq.ids[hs.start + 5:hs.end - 1] == ids[5:-1]
+
+
+def test_cumulative_encoding_and_unknown_waypoints():
+    b = _builder("cumulative")
+    frames = _frames(b)
+    plan = frames[-1].plan.copy()
+    plan[4:] = np.nan  # past the episode end: no target
+    frames[-1].plan = plan
+    seq = b.plan(frames)
+    s = _spans(seq, "plan")[-1]
+    labels = seq.labels[s.start:s.end]
+    assert labels[:20] == b.action.encode_plan(plan[:4])
+    assert labels[20:30] == [IGNORE] * 10
+    assert seq.weights[s.start + 20:s.start + 30] == [0.0] * 10
+
+
+def test_prompt_builders_are_prefixes_of_training_sequences(builder):
+    frames = _frames(builder)
+    seq = builder.plan(frames)
+    prompt = builder.plan_prompt(frames)
+    assert seq.ids[:len(prompt)] == prompt
+    assert seq.labels[len(prompt)] != IGNORE  # generation starts at the first labelled token
+    desc = builder.describe(frames)
+    prompt = builder.describe_prompt(frames)
+    assert desc.ids[:len(prompt)] == prompt and desc.labels[len(prompt)] != IGNORE
+    qa = builder.qa(frames)
+    last = SeqFrame(frames[-1].image_codes, frames[-1].description, ego_motion=frames[-1].ego_motion)
+    prompt = builder.answer_prompt([*frames[:-1], last], frames[-1].qa[0][0])
+    assert qa.ids[:len(prompt)] == prompt and qa.labels[len(prompt)] != IGNORE
+    img = builder.imagine(frames)
+    prompt = builder.imagine_prompt(frames[:-1], frames[-1].ego_motion)
+    assert img.ids[:len(prompt)] == prompt
+    s = _spans(img, "image")[-1]
+    assert s.start == len(prompt) and img.labels[s.start:s.end] == img.ids[s.start:s.end]
+
+
+def test_task_validation(builder):
+    frames = _frames(builder)
+    with pytest.raises(ValueError, match="at least one frame"):
+        builder.describe([])
+    with pytest.raises(ValueError, match="two frames"):
+        builder.imagine(frames[:1])
+    no_plan = [*frames[:-1], SeqFrame(frames[-1].image_codes)]
+    with pytest.raises(ValueError, match="plan"):
+        builder.plan(no_plan)
+    with pytest.raises(ValueError, match=r"\(h, w\)"):
+        builder.image_block_ids(torch.zeros(4, dtype=torch.long))
+
+
+def test_collate_pads_without_targets(builder):
+    a, b = builder.describe(_frames(builder, 1)), builder.plan(_frames(builder, 2))
+    ids, labels, weights = collate([a, b], builder.layout.pad)
+    assert ids.shape == (2, max(len(a), len(b)))
+    assert bool((labels[0, len(a):] == IGNORE).all()) and bool((weights[0, len(a):] == 0).all())
+    assert ids[1].tolist() == b.ids
+
+
+def test_doe_loss_weighting_shift_and_z_loss(builder):
+    seq = builder.plan(_frames(builder, 2))
+    ids, labels, weights = collate([seq], builder.layout.pad)
+    V = builder.config.transformer.vocab_size
+    logits = torch.randn(1, ids.shape[1], V, generator=torch.Generator().manual_seed(0))
+    loss, stats = doe_loss(logits, labels, weights, z_loss_weight=1e-5)
+    # reference computation: position t-1 predicts label t
+    lp = torch.log_softmax(logits[0, :-1], -1)
+    tgt, w = labels[0, 1:], weights[0, 1:]
+    valid = tgt != IGNORE
+    ce = -lp[valid].gather(1, tgt[valid][:, None])[:, 0]
+    want_ce = (ce * w[valid]).sum() / w[valid].sum()
+    z = torch.logsumexp(logits[0, :-1][valid], -1).pow(2).mean()
+    assert torch.allclose(loss, want_ce + 1e-5 * z, atol=1e-5)
+    assert stats["action_tokens"] == int((w == 5.0).sum()) > 0
+    assert stats["tokens"] == int(valid.sum())
+    # action weights matter: uniform weights give the plain mean instead
+    plain, _ = doe_loss(logits, labels, None, z_loss_weight=0.0)
+    assert torch.allclose(plain, ce.mean(), atol=1e-5)
+    # a perfect predictor has ~zero cross-entropy, proving the one-step shift
+    perfect = torch.full_like(logits, -30.0)
+    perfect[0, :-1][valid] = perfect[0, :-1][valid].scatter(1, tgt[valid][:, None], 30.0)
+    best, st = doe_loss(perfect, labels, weights, z_loss_weight=0.0)
+    assert float(best) < 1e-6 and st["ce"] < 1e-6
+    with pytest.raises(ValueError, match="logits"):
+        doe_loss(logits[0], labels, weights)

@@ -1,0 +1,273 @@
+"""DoeWorldModel (doe_ros/model/world_model.py): the DESIGN.md contract on a random-init tiny model."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from safetensors.torch import save_file
+
+from doe_ros.errors import UserError
+from doe_ros.model import DoeConfig, DoeWorldModel, Frame
+from doe_ros.model.sequence import SeqFrame
+from doe_ros.model.text import write_chameleon_standin
+from doe_ros.model.transformer import DoeTransformer, TransformerConfig
+from doe_ros.model.vq import VQConfig, VQGAN
+from doe_ros.model.world_model import builtin_corpus
+
+TINY = DoeConfig.tiny()
+MOTION = np.array([4.0, 0.05, 0.01])
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Single-threaded torch: on a shared 2-core box, OpenMP barriers make tiny ops ~10x slower."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def model() -> DoeWorldModel:
+    return DoeWorldModel.random_init(TINY, seed=0)
+
+
+def make_frames(n: int, seed: int = 0, sizes=((900, 1600), (144, 256), (32, 64))) -> list[Frame]:
+    """n frames 0.5 s apart of mixed camera resolutions; the first has no ego_motion."""
+    rng = np.random.default_rng(seed)
+    return [Frame(rng.integers(0, 256, (*sizes[i % len(sizes)], 3), dtype=np.uint8), 1_000 + i * 500_000_000,
+                  None if i == 0 else MOTION * (1 + 0.1 * i)) for i in range(n)]
+
+
+def test_config_presets_round_trip_and_validate():
+    for cfg in (DoeConfig.builtin(), DoeConfig.tiny()):
+        assert DoeConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+    b = DoeConfig.builtin()
+    assert b.grid == (9, 16) and b.image_block_len() == 157 and b.plan_encoding == "per_step"
+    assert b.layout.n_image_codes == b.vq.n_embed == 1024 and b.transformer.vocab_size == b.layout.size
+    with pytest.raises(ValueError, match="plan_encoding"):
+        TINY.with_changes(plan_encoding="absolute")
+    with pytest.raises(ValueError, match="horizon"):
+        TINY.with_changes(horizon=7)
+    with pytest.raises(UserError, match="bogus"):
+        DoeConfig.from_dict({"bogus": 1})
+
+
+def test_tasks_return_the_contract_types(model):
+    frames = make_frames(3)
+    model.reset()
+    text = model.describe(frames)
+    assert isinstance(text, str)
+    answer = model.answer(frames, "Is it safe to change lanes?")
+    assert isinstance(answer, str)
+    plan = model.plan(frames)
+    assert plan.shape == (TINY.horizon, 3) and plan.dtype == np.float64 and np.all(np.isfinite(plan))
+    actions = np.array([[4.0, 0.0, 0.0], [8.0, 0.2, 0.05], [12.0, 0.5, 0.1]])
+    images = model.imagine(frames, actions)
+    assert len(images) == 3
+    for img in images:
+        assert img.shape == (TINY.image_height, TINY.image_width, 3) and img.dtype == np.uint8
+
+
+def test_bad_inputs_raise_value_error(model):
+    good = make_frames(2)
+    cases = [
+        ([Frame(np.zeros((32, 64, 3), np.float32), 0)], "uint8"),
+        ([Frame(np.zeros((32, 64), np.uint8), 0)], "shape"),
+        ([Frame(np.zeros((32, 64, 4), np.uint8), 0)], "shape"),
+        ([good[1], good[0]], "increase"),
+        ([], "at least one"),
+        ([Frame(good[0].image, 0, np.array([1.0, np.nan, 0.0]))], "ego_motion"),
+    ]
+    for frames, match in cases:
+        with pytest.raises(ValueError, match=match):
+            model.plan(frames)
+    with pytest.raises(ValueError, match=r"\(k, 3\)"):
+        model.imagine(good, np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="question"):
+        model.answer(good, "  ")
+
+
+def test_save_and_load_round_trip(model, tmp_path):
+    frames = make_frames(3, seed=1)
+    model.reset()
+    plan, text = model.plan(frames), model.describe(frames)
+    folder = model.save_pretrained(tmp_path / "ckpt")
+    assert {"config.json", "model.safetensors", "vq", "text"} <= {p.name for p in folder.iterdir()}
+    cfg = json.loads((folder / "config.json").read_text())
+    assert cfg["doe"]["plan_encoding"] == "per_step" and "transformer" in cfg
+    loaded = DoeWorldModel.from_pretrained(folder)
+    assert loaded.config == model.config
+    np.testing.assert_array_equal(loaded.plan(frames), plan)
+    assert loaded.describe(frames) == text
+
+
+def test_streaming_encodes_only_the_new_frame(model):
+    frames = make_frames(6, seed=2)
+    model.reset()
+    model.plan(frames[:5])
+    s = model.last_stats
+    assert s.frames_encoded == 5 and s.tokens_reused == 0
+    f0_len = model.stream.frames[0].length
+    f4_image = model.stream.frames[4].length
+    model.plan(frames[1:6])
+    s = model.last_stats
+    assert s.frames_encoded == 1
+    assert s.tokens_trimmed == f0_len
+    kept = model.stream.frames[:4]  # BOS + f1..f4 were reused; f4's plan block is new
+    plan_block = len(kept[-1].plan_ids)
+    assert s.tokens_reused == 1 + sum(f.length for f in kept) - plan_block
+    assert s.tokens_encoded == plan_block + model.stream.frames[4].length
+    assert model.stream.stamps == [f.stamp_ns for f in frames[1:6]]
+    assert model.stream.cache.length == len(model._live_ids())
+    assert f4_image > 0
+    # the same frames again: nothing is encoded, the plan is the cached one
+    again = model.plan(frames[1:6])
+    assert model.last_stats.tokens_encoded == 0 and model.last_stats.tokens_generated == 0
+    assert again.shape == (TINY.horizon, 3)
+    # more frames than history_frames: only the last history_frames are kept
+    model.describe(make_frames(8, seed=2))
+    assert len(model.stream.frames) == TINY.history_frames
+
+
+def test_trim_re_places_bos_just_before_the_kept_frames(model):
+    frames = make_frames(6, seed=3)
+    model.reset()
+    model.describe(frames[:5])
+    model.describe(frames[1:6])
+    cache = model.stream.cache
+    first_pos = cache.position - cache.length  # BOS's absolute position now
+    ref = model.transformer.new_cache()
+    with torch.inference_mode():
+        model.transformer(torch.tensor([[TINY.layout.bos]]), ref, positions=torch.tensor([first_pos]))
+    for layer in range(TINY.transformer.num_hidden_layers):
+        assert torch.allclose(cache.keys[layer][:, :, 0], ref.keys[layer][:, :, 0], atol=1e-5)
+        assert torch.allclose(cache.values[layer][:, :, 0], ref.values[layer][:, :, 0], atol=1e-6)
+
+
+def test_incremental_stream_equals_one_shot_encoding():
+    frames = make_frames(4, seed=4)
+    a = DoeWorldModel.random_init(TINY, seed=0)
+    for n in range(1, 5):  # frame by frame, with tasks in between
+        a.plan(frames[:n])
+        a.describe(frames[:n])
+    b = DoeWorldModel.random_init(TINY, seed=0)
+    b.describe(frames)
+    assert a._live_ids() == b._live_ids()
+    assert torch.allclose(a.next_token_logits(), b.next_token_logits(), atol=1e-4)
+
+
+def test_stream_uses_the_training_sequence_format(model):
+    frames = make_frames(3, seed=5)
+    model.reset()
+    model.describe(frames)
+    seq = [SeqFrame(image_codes=e.codes, ego_motion=f.ego_motion) for e, f in zip(model.stream.frames, frames)]
+    prompt = model.builder.describe_prompt(seq)
+    describe = model.builder.prompt_ids(TINY.prompts.describe)
+    assert model._live_ids() + describe == prompt
+
+
+def test_tasks_never_pollute_the_live_context(model):
+    frames = make_frames(3, seed=6)
+    model.reset()
+    model.describe(frames)
+    before, length = model.next_token_logits(), model.stream.cache.length
+    model.imagine(frames, np.array([[4.0, 0.0, 0.0]]))
+    model.answer(frames, "What is ahead?")
+    model.plan(frames)
+    assert model.stream.cache.length == length
+    assert torch.equal(model.next_token_logits(), before)
+
+
+def test_description_is_cached_per_frame(model):
+    frames = make_frames(2, seed=7)
+    model.reset()
+    text = model.describe(frames)
+    generated = model.last_stats.tokens_generated
+    assert generated > 0
+    model.plan(frames)
+    s = model.last_stats
+    assert s.description_cached
+    entry = model.stream.frames[-1]
+    assert s.tokens_generated == len(entry.action_ids) + 5 * TINY.horizon
+    assert model.describe(frames) == text and model.last_stats.tokens_generated == 0
+
+
+def test_unknown_ego_motion_uses_the_planned_first_waypoint(model):
+    frames = make_frames(2, seed=8)
+    blind = Frame(frames[1].image, frames[1].stamp_ns, None)
+    for plan_first in (True, False):
+        model.reset()
+        if plan_first:
+            model.plan(frames[:1])
+        else:
+            model.describe(frames[:1])
+        model.describe([frames[0], blind])
+        entry = model.stream.frames[0]
+        assert entry.first_wp is not None
+        n = len(model.builder.prompt_ids(TINY.prompts.plan))
+        assert entry.plan_ids[n:n + 5] == model.builder.waypoint_ids(entry.first_wp)
+
+
+def test_rebuild_re_encodes_from_bos_when_positions_grow():
+    cfg = TINY.with_changes(rebuild_position=700)  # a 5-frame tiny context is ~540 tokens
+    frames = make_frames(12, seed=9)
+    a = DoeWorldModel.random_init(cfg, seed=0)
+    rebuilds = 0
+    for n in range(1, 13):
+        window = frames[max(0, n - cfg.history_frames):n]
+        a.describe(window)
+        assert a.stream.cache.position <= cfg.rebuild_position
+        if a.last_stats.rebuilt:
+            rebuilds += 1
+            # right after a rebuild the context is exactly what a fresh model builds from these frames
+            b = DoeWorldModel.random_init(cfg, seed=0)
+            b.describe(window)
+            assert a._live_ids() == b._live_ids()
+            assert torch.allclose(a.next_token_logits(), b.next_token_logits(), atol=1e-4)
+    assert rebuilds >= 1
+
+
+# ------------------------------------------------------------------------------------------------ HF folder
+def _hf_chameleon_folder(root):
+    """A tiny Lumina/Doe-1 style folder: HF config.json + weights, tokenizer/{text_tokenizer.json, vqgan.*}."""
+    tcfg = TransformerConfig(vocab_size=65536, hidden_size=32, intermediate_size=64, num_hidden_layers=1,
+                             num_attention_heads=2, max_position_embeddings=4096, qk_norm_shape="single")
+    torch.manual_seed(0)
+    save_file(DoeTransformer(tcfg).state_dict(), str(root / "model.safetensors"))
+    hf = {"model_type": "chameleon", "vocab_size": 65536, "hidden_size": 32, "intermediate_size": 64,
+          "num_hidden_layers": 1, "num_attention_heads": 2, "max_position_embeddings": 4096,
+          "rope_theta": 10000.0, "hidden_act": "silu"}
+    (root / "config.json").write_text(json.dumps(hf))
+    tok = root / "tokenizer"
+    tok.mkdir()
+    write_chameleon_standin(tok / "text_tokenizer.json", builtin_corpus()[:200], vocab_size=300)
+    vq = VQConfig(ch=32, ch_mult=(1, 1, 1, 1, 1), num_res_blocks=1, z_channels=8, embed_dim=8, n_embed=8192,
+                  resolution=64)
+    torch.save({"state_dict": VQGAN(vq).state_dict()}, tok / "vqgan.ckpt")
+    dd = {"double_z": False, "z_channels": 8, "resolution": 64, "in_channels": 3, "out_ch": 3, "ch": 32,
+          "ch_mult": [1, 1, 1, 1, 1], "num_res_blocks": 1, "attn_resolutions": [], "dropout": 0.0}
+    (tok / "vqgan.yaml").write_text(yaml.safe_dump(
+        {"model": {"params": {"embed_dim": 8, "n_embed": 8192, "ddconfig": dd}}}))
+    return root
+
+
+def test_hf_chameleon_folder_loads_through_the_same_code(tmp_path):
+    m = DoeWorldModel.from_pretrained(_hf_chameleon_folder(tmp_path))
+    cfg = m.config
+    assert cfg.layout.name == "chameleon" and cfg.plan_encoding == "cumulative"
+    assert (cfg.image_width, cfg.image_height, cfg.grid) == (672, 384, (24, 42))
+    frames = make_frames(1, sizes=((900, 1600),))
+    m.describe(frames)
+    block = m.stream.frames[0].image_ids
+    # Lumina's block: BOI, <reserved08812> (12 grids), <reserved08821> (21 grids), 24 rows of 42 + newline, EOI
+    assert block[:3] == [8197, 8816, 8825] and block[-2:] == [8196, 8710]
+    assert len(block) == 1036 + 1
+    plan = m.plan(frames)
+    assert plan.shape == (6, 3) and np.all(np.isfinite(plan))
+    assert m.stream.frames[0].plan is plan or np.array_equal(m.stream.frames[0].plan, plan)
+    assert m.layout.boa == 10004  # Doe-1's action-block hint (reference 1.5)
