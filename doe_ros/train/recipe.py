@@ -1,0 +1,171 @@
+"""The reproduction recipe of the shipped built-in model: data -> VQ -> tokens -> world model -> `doe_builtin`.
+
+1. Generate training episodes of every built-in scenario with `doe-ros world --format shards` (seeds from
+   `train_seed`, refused by the generator if they touch the held-out split) and a small held-out set
+   (seeds of `heldout-v1`) for periodic evaluation.
+2. Train the VQ tokenizer on the training frames.
+3. Tokenize every frame once (cached next to the shards) and train the world model.
+4. Copy the final model to `OUT/doe_builtin` with this recipe's config.
+
+Every stage skips work that is already done (complete shards, a trained VQ with the same config, LM
+checkpoints to resume from), so an interrupted run continues where it stopped. Under torchrun, rank 0
+generates data while the others wait; VQ and LM training use every rank.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+from doe_ros.data.splits import HELDOUT_SPLIT, SCENARIOS
+from doe_ros.errors import UserError
+from doe_ros.train.distributed import DistEnv, barrier, init_distributed
+from doe_ros.train.lm_train import LATEST_FILE, LMTrainConfig, train_lm
+from doe_ros.train.optim import OptimConfig
+from doe_ros.train.vq_train import CONFIG_FILE as VQ_CONFIG_FILE
+from doe_ros.train.vq_train import VQTrainConfig, train_vq
+
+log = logging.getLogger("doe_ros.train")
+
+SCALES = ("small", "full")
+MODEL_DIR = "doe_builtin"
+WORK_DIR = "doe_builtin_work"
+RECIPE_FILE = "recipe.json"
+MANIFEST = "manifest.json"
+
+
+@dataclass(frozen=True)
+class RecipeConfig:
+    """What the recipe generates and trains; `preset(scale)` gives the two shipped scales."""
+
+    scale: str = "small"
+    scenarios: tuple[str, ...] = SCENARIOS
+    train_episodes: int = 2         # per scenario
+    train_seed: int = 0             # first training seed (held-out seeds are refused by the generator)
+    heldout_episodes: int = 1       # per scenario, from the held-out split's first seed
+    frames: int | None = None       # frames per episode (None: the scenario preset)
+    image_size: str = "128x72"      # rendered at the model's input size (the renderer supersamples 2x)
+    workers: int = 2
+    vq: VQTrainConfig = field(default_factory=VQTrainConfig)
+    lm: LMTrainConfig = field(default_factory=LMTrainConfig)
+
+    def to_dict(self) -> dict:
+        """Nested plain dict."""
+        return asdict(self)
+
+    @classmethod
+    def preset(cls, scale: str) -> RecipeConfig:
+        """`small`: a sanity run of every stage (about 1.5 h on one shared CPU core); `full`: the shipped budget."""
+        if scale == "small":
+            return cls(scale="small", train_episodes=2, heldout_episodes=1,
+                       vq=VQTrainConfig(steps=200, batch_size=8, warmup_steps=20, dead_code_steps=50,
+                                        log_every=10, save_every=100),
+                       lm=LMTrainConfig(steps=100, global_batch=8, micro_batch=4,
+                                        optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=20),
+                                        eval_every=50, eval_examples=32, save_every=50, log_every=10))
+        if scale == "full":
+            return cls(scale="full", train_episodes=150, heldout_episodes=10,
+                       vq=VQTrainConfig(steps=20000, batch_size=32, warmup_steps=500, dead_code_steps=200,
+                                        log_every=50, save_every=1000),
+                       lm=LMTrainConfig(steps=20000, global_batch=24, micro_batch=4,
+                                        optim=OptimConfig(lr=6e-4, min_lr=6e-5, warmup_steps=500),
+                                        eval_every=1000, eval_examples=256, save_every=1000, log_every=20))
+        raise UserError(f"--scale {scale!r}: expected one of {SCALES}")
+
+    @classmethod
+    def from_dict(cls, d: dict, base: RecipeConfig | None = None) -> RecipeConfig:
+        """`base` (default: the `scale` preset) with the keys of `d` applied; unknown keys are a UserError."""
+        d = dict(d)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise UserError(f"recipe config: unknown key(s) {unknown}; expected a subset of {sorted(known)}")
+        base = base or cls.preset(d.get("scale", "small"))
+        if "vq" in d:
+            d["vq"] = VQTrainConfig.from_dict({**base.vq.to_dict(), **d["vq"]})
+        if "lm" in d:
+            lm = base.lm.to_dict()
+            for key, value in d["lm"].items():
+                lm[key] = {**lm[key], **value} if isinstance(value, dict) and isinstance(lm.get(key), dict) else value
+            d["lm"] = LMTrainConfig.from_dict(lm)
+        if "scenarios" in d:
+            d["scenarios"] = tuple(d["scenarios"])
+        return replace(base, **d)
+
+    def on_device(self, device: str) -> RecipeConfig:
+        """The same recipe with both trainers on `device`."""
+        return replace(self, vq=replace(self.vq, device=device), lm=replace(self.lm, device=device))
+
+
+def _generate(out: Path, cfg: RecipeConfig, split: str) -> Path:
+    """Shards of `split` via `doe-ros world --format shards` (skipped when complete ones exist)."""
+    from doe_ros.data import generate
+
+    if (out / MANIFEST).is_file():
+        log.info("recipe: reusing %s shards in %s", split, out)
+        return out
+    if out.exists():  # an interrupted generation: its shards are incomplete
+        shutil.rmtree(out)
+    episodes = cfg.train_episodes if split == "train" else cfg.heldout_episodes
+    seed = cfg.train_seed if split == "train" else HELDOUT_SPLIT.first_seed
+    args = argparse.Namespace(scenario=list(cfg.scenarios), episodes=episodes, seed=seed, out=out, format="shards",
+                              workers=cfg.workers, split=split, frames=cfg.frames, image_size=cfg.image_size,
+                              shard_size=1000, no_compress=False)
+    generate.run(args)
+    return out
+
+
+def _vq_done(folder: Path, cfg: VQTrainConfig) -> bool:
+    """A finished VQ run with the same training config."""
+    file = folder / VQ_CONFIG_FILE
+    if not (folder / "vq.safetensors").is_file() or not file.is_file():
+        return False
+    saved = json.loads(file.read_text(encoding="utf-8"))
+    mine = cfg.to_dict()
+    return {k: v for k, v in saved.items() if k != "device"} == {k: v for k, v in mine.items() if k != "device"} \
+        and (folder / "vq_log.csv").is_file() and _logged_steps(folder / "vq_log.csv") >= cfg.steps
+
+
+def _logged_steps(csv_path: Path) -> int:
+    """The last step in a log CSV (0 when empty)."""
+    lines = csv_path.read_text(encoding="utf-8").strip().splitlines()
+    return int(lines[-1].split(",")[0]) if len(lines) > 1 else 0
+
+
+def run_recipe(out: str | Path, cfg: RecipeConfig, env: DistEnv | None = None) -> Path:
+    """Run every stage; returns `OUT/doe_builtin`."""
+    env = env or init_distributed(cfg.lm.device)
+    out = Path(out)
+    work = out / WORK_DIR
+    train_dir, heldout_dir = work / "data" / "train", work / "data" / "heldout"
+    if env.is_main:
+        work.mkdir(parents=True, exist_ok=True)
+        (work / RECIPE_FILE).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n", encoding="utf-8")
+        _generate(train_dir, cfg, "train")
+        if cfg.heldout_episodes > 0:
+            _generate(heldout_dir, cfg, "heldout")
+    barrier(env)
+    vq_dir = work / "vq"
+    if _vq_done(vq_dir, cfg.vq):
+        log.info("recipe: reusing the trained VQ in %s", vq_dir)
+    else:
+        train_vq(train_dir, vq_dir, cfg.vq, env)
+    barrier(env)
+    lm_dir = work / "lm"
+    resume = lm_dir if (lm_dir / LATEST_FILE).is_file() else None
+    final = train_lm(cfg.lm, train_dir, lm_dir, vq=vq_dir, resume=resume,
+                     eval_data=heldout_dir if cfg.heldout_episodes > 0 else None, env=env)
+    target = out / MODEL_DIR
+    if env.is_main:
+        if target.exists():
+            shutil.rmtree(target)
+        shutil.copytree(final, target)
+        (target / RECIPE_FILE).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n", encoding="utf-8")
+        log.info("recipe: the built-in model is in %s", target)
+    barrier(env)
+    return target
+

@@ -1,0 +1,100 @@
+"""doe_ros/train/data.py: the VQ code cache, windows, the seeded task mix, sequences that fit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from doe_ros.data.shards import ShardDataset
+from doe_ros.model.config import DoeConfig
+from doe_ros.model.sequence import IGNORE
+from doe_ros.model.vq import VQGAN
+from doe_ros.train.data import (TASKS, DataConfig, TaskMix, TokenizedDataset, cache_codes, eval_indices,
+                                fitted_images, make_builder, train_text_tokenizer)
+
+TINY = DoeConfig.tiny()
+
+
+@pytest.fixture(scope="module")
+def parts(shards, vq_dir):
+    ds = ShardDataset(shards["train"])
+    vq = VQGAN.from_pretrained(vq_dir)
+    codes = cache_codes(ds, vq, TINY.image_width, TINY.image_height)
+    text = train_text_tokenizer(ds, TINY)
+    return ds, vq, codes, make_builder(TINY, text)
+
+
+def test_codes_are_encoded_once_and_keyed_by_the_tokenizer(parts, tmp_path):
+    ds, vq, codes, _ = parts
+    files = sorted(ds.root.glob("vq_codes-*.npy"))
+    assert len(files) == 1
+    stamp = files[0].stat().st_mtime_ns
+    again = cache_codes(ds, vq, TINY.image_width, TINY.image_height)
+    assert files[0].stat().st_mtime_ns == stamp and np.array_equal(again, codes)
+    want = vq.encode(torch.from_numpy(fitted_images(ds, np.arange(len(ds)), TINY.image_width, TINY.image_height)))
+    assert codes.shape == (len(ds), *TINY.grid) and np.array_equal(codes, want.numpy())
+    torch.manual_seed(123)
+    other = VQGAN(vq.cfg)
+    cache_codes(ds, other, TINY.image_width, TINY.image_height)
+    assert len(sorted(ds.root.glob("vq_codes-*.npy"))) == 2  # a different tokenizer never reuses stale codes
+
+
+def test_one_window_per_frame_inside_its_episode(parts):
+    ds, _, codes, builder = parts
+    data = TokenizedDataset(ds, codes, builder, DataConfig(), max_len=512)
+    assert len(data) == len(ds) == 12
+    for w in data.windows:
+        assert len({ds.episode_of(i) for i in w}) == 1 and 1 <= len(w) <= DataConfig().history
+    assert [len(w) for w in data.windows[:6]] == [1, 2, 3, 4, 5, 5]
+
+
+def test_task_draws_are_seeded_and_follow_the_mix(parts):
+    ds, _, codes, builder = parts
+    a = TokenizedDataset(ds, codes, builder, DataConfig(seed=3), max_len=512)
+    b = TokenizedDataset(ds, codes, builder, DataConfig(seed=3), max_len=512)
+    draws = [[a.task_of(i, e) for i in range(len(a))] for e in range(6)]
+    assert draws == [[b.task_of(i, e) for i in range(len(b))] for e in range(6)]
+    assert len({t for row in draws for t in row}) >= 3 and draws[0] != draws[1]
+    only = TokenizedDataset(ds, codes, builder, DataConfig(mix=TaskMix(describe=0, qa=0, counterfactual=0, plan=1,
+                                                                            imagine=0)), max_len=512)
+    assert {only.task_of(i, e) for i in range(len(only)) for e in range(3)} == {"plan"}
+    assert set(TASKS) >= {t for row in draws for t in row}
+
+
+def test_plan_example_weighs_actions_and_labels_the_masks(parts):
+    ds, _, codes, builder = parts
+    data = TokenizedDataset(ds, codes, builder, DataConfig(), max_len=2048)
+    task, seq = data.example(4, task="plan")
+    assert task == "plan"
+    plan = [s for s in seq.spans if s.kind == "plan"][-1]
+    labels = seq.labels[plan.start:plan.end]
+    weights = seq.weights[plan.start:plan.end]
+    lay = TINY.layout
+    assert labels[0] == lay.boa and seq.ids[plan.start + 5] == lay.mask_base  # masks in the input ...
+    assert all(lay.xy_start <= v < lay.yaw_start + lay.yaw_count for v in (labels[6], labels[7], labels[8]))
+    assert weights[:-1] == [5.0] * 30 and weights[-1] == 1.0  # ... real waypoints 2..6 as their labels, x5
+    images = [s for s in seq.spans if s.kind == "image"]
+    assert len(images) == 5 and all(v == IGNORE for s in images for v in seq.labels[s.start:s.end])
+
+
+def test_imagine_labels_only_the_last_image_and_long_examples_drop_old_frames(parts):
+    ds, _, codes, builder = parts
+    data = TokenizedDataset(ds, codes, builder, DataConfig(), max_len=2048)
+    _, seq = data.example(5, task="imagine")
+    images = [s for s in seq.spans if s.kind == "image"]
+    assert len(images) == 3
+    assert all(v != IGNORE for v in seq.labels[images[-1].start:images[-1].end])
+    assert all(v == IGNORE for s in images[:-1] for v in seq.labels[s.start:s.end])
+    full = len(data.example(5, task="plan")[1])
+    short = TokenizedDataset(ds, codes, builder, DataConfig(), max_len=full - 1)
+    _, cut = short.example(5, task="plan")
+    assert len(cut) < full and len([s for s in cut.spans if s.kind == "image"]) < 5
+    tiny = TokenizedDataset(ds, codes, builder, DataConfig(), max_len=100)  # not even one frame fits
+    _, stub = tiny.example(5, task="qa")
+    assert len(stub) == 100 and tiny.truncated == 1 and stub.spans[-1].end <= 100
+
+
+def test_eval_indices_are_fixed_and_spread():
+    assert eval_indices(100, 5).tolist() == [0, 25, 50, 74, 99]
+    assert eval_indices(3, 10).tolist() == [0, 1, 2]

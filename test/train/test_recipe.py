@@ -1,0 +1,59 @@
+"""doe_ros/train/recipe.py via `doe-ros train builtin`: every stage on a tiny recipe, then a rerun reusing them."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from doe_ros.cli import main
+from doe_ros.data.shards import ShardDataset
+from doe_ros.data.splits import HELDOUT_SPLIT
+from doe_ros.errors import UserError
+from doe_ros.model.world_model import DoeWorldModel
+from doe_ros.train.recipe import RecipeConfig
+
+TINY_RECIPE = {
+    "scenarios": ["merge"], "train_episodes": 1, "heldout_episodes": 1, "frames": 4, "image_size": "64x36",
+    "workers": 1,
+    "vq": {"model": "tiny", "steps": 2, "batch_size": 2, "log_every": 1, "threads": 1},
+    "lm": {"model": "tiny", "steps": 2, "global_batch": 2, "micro_batch": 1, "log_every": 1, "eval_every": 0,
+           "eval_examples": 2, "threads": 1, "optim": {"warmup_steps": 1}},
+}
+
+
+def test_builtin_command_runs_every_stage_then_reuses_them(tmp_path):
+    cfg_file = tmp_path / "recipe.json"
+    cfg_file.write_text(json.dumps(TINY_RECIPE))
+    out = tmp_path / "models"
+    assert main(["train", "builtin", "--out", str(out), "--device", "cpu", "--config", str(cfg_file)]) == 0
+    work = out / "doe_builtin_work"
+    train, heldout = ShardDataset(work / "data" / "train"), ShardDataset(work / "data" / "heldout")
+    assert train.split == "train" and heldout.split == HELDOUT_SPLIT.name
+    assert {e.seed for e in train.episodes} == {0}
+    assert all(HELDOUT_SPLIT.contains(e.scenario, e.seed) for e in heldout.episodes)
+    assert list(train.root.glob("vq_codes-*.npy")) and list(heldout.root.glob("vq_codes-*.npy"))
+    model = DoeWorldModel.from_pretrained(out / "doe_builtin")
+    assert model.config.name == "tiny"
+    saved = json.loads((out / "doe_builtin" / "recipe.json").read_text())
+    assert saved["lm"]["steps"] == 2 and saved["vq"]["steps"] == 2 and saved["scale"] == "small"
+    assert (work / "lm" / "eval_log.csv").read_text().count("\n") == 2  # header + the final evaluation
+
+    vq_stamp = (work / "vq" / "vq.safetensors").stat().st_mtime_ns
+    shard_stamp = (work / "data" / "train" / "manifest.json").stat().st_mtime_ns
+    assert main(["train", "builtin", "--out", str(out), "--device", "cpu", "--config", str(cfg_file)]) == 0
+    assert (work / "vq" / "vq.safetensors").stat().st_mtime_ns == vq_stamp
+    assert (work / "data" / "train" / "manifest.json").stat().st_mtime_ns == shard_stamp
+    assert (work / "lm" / "train_log.csv").read_text().count("\n") == 3  # resumed at step 2: no new steps
+
+
+def test_presets_and_bad_recipe_keys():
+    small, full = RecipeConfig.preset("small"), RecipeConfig.preset("full")
+    assert full.train_episodes > small.train_episodes and full.lm.steps > small.lm.steps
+    assert full.lm.model == "builtin" and full.lm.global_batch == 24
+    with pytest.raises(UserError, match="train_episodez"):
+        RecipeConfig.from_dict({"train_episodez": 3})
+    with pytest.raises(UserError, match="stepz"):
+        RecipeConfig.from_dict({"vq": {"stepz": 3}})
+    with pytest.raises(UserError, match="--scale 'medium'"):
+        RecipeConfig.preset("medium")
