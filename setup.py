@@ -1,5 +1,6 @@
 """doe_ros: a Doe-1 style driving world model as a ROS 2 Jazzy (ament_python) package."""
 
+import os
 from glob import glob
 
 from setuptools import find_packages, setup
@@ -12,6 +13,19 @@ def share(subdir: str, pattern: str) -> tuple[str, list[str]]:
     return (f"share/{PACKAGE}/{subdir}", sorted(glob(pattern)))
 
 
+def share_tree(top: str) -> list[tuple[str, list[str]]]:
+    """data_files entries installing every file below `top` (bags, models) with its folder structure.
+
+    Training work folders (`*_work`, git-ignored) stay out of the install.
+    """
+    entries = []
+    files_below = [p for p in glob(f"{top}/**/*", recursive=True) if os.path.isfile(p) and "_work" not in p]
+    for folder in sorted({os.path.dirname(p) for p in files_below}):
+        files = sorted(p for p in glob(f"{folder}/*") if os.path.isfile(p))
+        entries.append((f"share/{PACKAGE}/{folder}", files))
+    return entries
+
+
 setup(
     name=PACKAGE,
     version="0.1.0",
@@ -21,7 +35,9 @@ setup(
         (f"share/{PACKAGE}", ["package.xml"]),
         share("launch", "launch/*_launch.py"),
         share("config", "config/*.yaml"),
-        share("bags", "bags/README.md"),
+        share("bench", "bench/*.py"),
+        *share_tree("bags"),
+        *share_tree("models"),
     ],
     python_requires=">=3.10",
     install_requires=[
@@ -35,6 +51,7 @@ setup(
         "pyyaml",
         "tqdm",
         "matplotlib",
+        "pycocoevalcap==1.2",  # caption metrics (BLEU/ROUGE-L/CIDEr-D, METEOR jar when java exists)
     ],
     extras_require={
         # PyPI ROS wheels for a pip/venv install; a ROS 2 Jazzy install brings rclpy itself.
@@ -42,8 +59,7 @@ setup(
         "test": [
             "pytest",
             "pytest-timeout",
-            "transformers>=4.44",
-            "pycocoevalcap==1.2",
+            "transformers>=4.44",  # HF Chameleon parity tests only; it does not pull torch
             "colcon-core",
             "colcon-ros",
             "colcon-python-setup-py",
@@ -59,6 +75,10 @@ setup(
     entry_points={
         "console_scripts": [
             "doe-ros = doe_ros.cli:main",
+            "perception = doe_ros.ros.perception:main",
+            "planner = doe_ros.ros.planner:main",
+            "predictor = doe_ros.ros.predictor:main",
+            "bringup = doe_ros.ros.bringup:main",
         ],
     },
 )
