@@ -1,0 +1,192 @@
+"""Benchmark the live nodes: `.venv/bin/python bench/bench_nodes.py --duration 60 --json out/bench_nodes.json`.
+
+Runs perception, planner and predictor in one process (like `bringup`, one shared model) against a
+30 Hz synthetic camera with 10 Hz odometry for `--duration` seconds after a warm-up, and reports per
+node the latency (image receipt -> publish) p50/p95, frames received/processed/dropped, the session's
+shared-work counters, and the process RSS after warm-up and at the end. Without `--model` it uses a
+random-init model of `--config` (tiny or builtin) saved to a temporary folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+NS = 1_000_000_000
+
+
+def rss_bytes() -> int:
+    """Resident set size of this process (Linux /proc)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096
+
+
+class SyntheticCamera:
+    """Publishes rgb8 frames at `rate` Hz and odometry at 10 Hz from a thread, on a simulated clock."""
+
+    def __init__(self, node, rate: float, hw: tuple[int, int]):
+        from nav_msgs.msg import Odometry
+        from sensor_msgs.msg import Image
+
+        from doe_ros.ros.camera_node import CAMERA_QOS, OUTPUT_QOS
+
+        self.rate = rate
+        self.image_pub = node.create_publisher(Image, "/camera/front/image_raw", CAMERA_QOS)
+        self.odom_pub = node.create_publisher(Odometry, "/odom", OUTPUT_QOS)
+        rng = np.random.default_rng(0)
+        self.frames = [rng.integers(0, 256, (*hw, 3), dtype=np.uint8) for _ in range(16)]
+        self.published = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        from nav_msgs.msg import Odometry
+
+        from doe_ros.ros.convert import ns_to_time
+        from doe_ros.ros.image_conv import rgb_to_image
+
+        start = time.monotonic()
+        i = 0
+        per_odom = max(1, round(self.rate / 10.0))
+        while not self.stop.is_set():
+            stamp = 1000 * NS + int(i * NS / self.rate)
+            if i % per_odom == 0:
+                odom = Odometry()
+                odom.header.stamp = ns_to_time(stamp)
+                odom.header.frame_id = "odom"
+                odom.child_frame_id = "base_link"
+                odom.pose.pose.position.x = float(5.0 * (stamp - 1000 * NS) / NS)
+                odom.pose.pose.orientation.w = 1.0
+                self.odom_pub.publish(odom)
+            self.image_pub.publish(rgb_to_image(self.frames[i % len(self.frames)], ns_to_time(stamp), "camera_front"))
+            self.published += 1
+            i += 1
+            self.stop.wait(max(0.0, start + i / self.rate - time.monotonic()))
+
+
+def make_model(config_name: str, folder: Path) -> Path:
+    """A random-init model of the named DoeConfig preset, saved like a checkpoint."""
+    from doe_ros.model.config import DoeConfig
+    from doe_ros.model.world_model import DoeWorldModel
+
+    config = getattr(DoeConfig, config_name)()
+    return DoeWorldModel.random_init(config, seed=0).save_pretrained(folder / config_name)
+
+
+def run(model: Path, duration: float, warmup: float, rate: float, history: int, horizon: int,
+        hw: tuple[int, int]) -> dict:
+    """The benchmark itself; returns the JSON report."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+
+    from doe_ros.ros.bringup import create_nodes, executor_threads
+
+    context = Context()
+    rclpy.init(context=context)
+    executor = MultiThreadedExecutor(num_threads=executor_threads(3) + 1, context=context)
+    nodes = []
+    harness = Node("bench_camera", context=context)
+    executor.add_node(harness)
+
+    def spin() -> None:
+        try:
+            executor.spin()
+        except ExternalShutdownException:
+            pass
+
+    spin_thread = threading.Thread(target=spin, daemon=True)
+    wait = threading.Event()
+    try:
+        t_load = time.monotonic()
+        nodes = create_nodes(context=context, parameter_overrides=[
+            Parameter("model_path", value=str(model)), Parameter("history_frames", value=int(history)),
+            Parameter("horizon", value=int(horizon))])
+        load_s = time.monotonic() - t_load
+        for node in nodes:
+            executor.add_node(node)
+        spin_thread.start()
+        camera = SyntheticCamera(harness, rate, hw)
+        while camera.image_pub.get_subscription_count() < len(nodes):
+            wait.wait(0.05)
+        camera.thread.start()
+        while not all(n.counters.snapshot()["processed"] >= history for n in nodes):
+            wait.wait(0.1)  # warm-up: the history is full and every code path ran
+        wait.wait(warmup)
+        for node in nodes:  # measure the steady state only
+            node.latency.reset()
+        before = {n.get_name(): n.counters.snapshot() for n in nodes}
+        rss0 = rss_bytes()
+        t0 = time.monotonic()
+        published0 = camera.published
+        wait.wait(duration)
+        rss1 = rss_bytes()
+        elapsed = time.monotonic() - t0
+        published = camera.published - published0
+        camera.stop.set()
+        camera.thread.join(5)
+        report = {
+            "model": str(model), "model_load_s": round(load_s, 2), "duration_s": round(elapsed, 1),
+            "camera_hz": rate, "image_hw": list(hw), "history_frames": nodes[0].session.history_frames,
+            "predictor_horizon": horizon, "published_frames": published,
+            "rss_mib_after_warmup": round(rss0 / 2**20, 1), "rss_mib_end": round(rss1 / 2**20, 1),
+            "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2),
+            "nodes": {}, "session": nodes[0].session.snapshot(),
+        }
+        for node in nodes:
+            c, b = node.counters.snapshot(), before[node.get_name()]
+            lat = node.latency.percentiles()
+            report["nodes"][node.get_name()] = {
+                "latency_p50_ms": round(lat[0] * 1e3, 1) if lat else None,
+                "latency_p95_ms": round(lat[1] * 1e3, 1) if lat else None,
+                "received": c["received"] - b["received"], "processed": c["processed"] - b["processed"],
+                "dropped": c["dropped"] - b["dropped"], "rejected": c["rejected"] - b["rejected"],
+                "errors": c["errors"] - b["errors"],
+                "outputs_per_s": round((c["processed"] - b["processed"]) / elapsed, 3),
+            }
+        return report
+    finally:
+        executor.shutdown()
+        if spin_thread.is_alive():
+            spin_thread.join(5)
+        for node in nodes:
+            node.destroy_node()
+        harness.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse flags, run, print and optionally save the JSON report."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", type=Path, help="checkpoint folder (default: a random-init --config model)")
+    p.add_argument("--config", default="tiny", choices=["tiny", "builtin"], help="preset for the random-init model")
+    p.add_argument("--duration", type=float, default=60.0, help="measured seconds after warm-up")
+    p.add_argument("--warmup", type=float, default=5.0, help="seconds after the history first filled")
+    p.add_argument("--rate", type=float, default=30.0, help="camera Hz")
+    p.add_argument("--history", type=int, default=5, help="history_frames parameter")
+    p.add_argument("--horizon", type=int, default=2, help="predictor horizon")
+    p.add_argument("--size", type=int, nargs=2, default=[360, 640], metavar=("H", "W"), help="camera image size")
+    p.add_argument("--json", type=Path, help="write the report here")
+    a = p.parse_args(argv)
+    with tempfile.TemporaryDirectory() as tmp:
+        model = a.model or make_model(a.config, Path(tmp))
+        report = run(model, a.duration, a.warmup, a.rate, a.history, a.horizon, tuple(a.size))
+    text = json.dumps(report, indent=2)
+    print(text)
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        a.json.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,36 @@
+# doe_ros node parameters (ROS 2 parameter-file format). Use with
+#   bringup --ros-args --params-file config/doe_ros.yaml          (all three nodes, one shared model)
+#   planner --ros-args --params-file config/doe_ros.yaml -p plan_horizon:=4
+# `-p name:=value` on the command line wins over this file's `/**` section (a node-named section, e.g.
+# `planner:`, would win over `-p`, so everything lives under `/**`; a node ignores parameters it does not
+# declare). Topic names are relative: a namespace and `-r old:=new` remapping apply. Read-only parameters
+# (model, topics, history) are fixed at start-up.
+/**:
+  ros__parameters:
+    model_path: ""                 # "" = the built-in model (share/doe_ros/models/doe_builtin)
+    device: cpu                    # cpu | cuda | cuda:N | mps
+    dtype: auto                    # auto | float32 | bfloat16 | float16
+    history_frames: 5              # 1..16 frames of context (the model keeps at most its own number)
+    history_period: 0.5            # s between history frames (the model's 2 Hz frame period)
+    image_topic: camera/front/image_raw   # + camera/front/image_raw/compressed (image_transport)
+    odom_topic: odom
+    max_rate: 0.0                  # Hz, 0 = every frame the model can keep up with
+    diagnostic_updater:
+      period: 1.0                  # s between /diagnostics messages
+
+    # perception
+    description_topic: doe/description
+    question_topic: doe/question
+    answer_topic: doe/answer
+
+    # planner
+    plan_topic: doe/plan
+    markers_topic: doe/plan_markers
+    plan_horizon: 6                # waypoints, 0.5 s apart
+    base_frame_id: base_link
+
+    # predictor
+    imagined_topic: doe/imagined/image
+    horizon: 2                     # imagined frames per prediction, 0.5 s apart
+    every_n: 1                     # predict on every n-th camera frame
+    camera_frame_id: ""            # "" = the input image's frame id

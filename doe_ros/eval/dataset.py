@@ -1,0 +1,524 @@
+"""`doe-ros eval planning|vqa|video`: dataset-level evaluation without ROS, sharded over processes.
+
+Every sample of the data (built-in shards, or nuScenes + OmniDrive via `doe_ros.data.nuscenes`) is scored
+with its episode history (up to the model's `history_frames`, never across episodes):
+
+- planning: the model's plan and two baselines beside it, scored by `PlanningAccumulator` in every L2 and
+  collision convention (doe_ros/eval/metrics/planning.py). `constant-velocity` repeats the last ego
+  motion of the history (the motion since the previous frame; the speed straight ahead on a first
+  frame). `expert` is the ground-truth plan itself: L2 0 and no collision by construction (GT-collision
+  steps are masked), a check of the pipeline, not a competitor.
+- vqa: descriptions (BLEU/ROUGE-L/CIDEr-D/METEOR, fact accuracy of `narrator.parse_facts` against the
+  frame's facts) and answers to the frame's QA pairs (captions; keyword AP/AR on counterfactual pairs).
+- video: frames imagined along the GT plan vs the episode's real frames at +0.5 s and +1.5 s (PSNR, SSIM,
+  FID on an in-project random-conv extractor), beside the copy-last-frame baseline.
+
+Writes `metrics.json` (and `report.md` with plots) into --out and prints the headline numbers as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from doe_ros.errors import UserError
+
+TASKS = ("planning", "vqa", "video")
+IMAGINE_STEPS = (1, 3)          # imagined frames compared: +0.5 s and +1.5 s
+DESCRIPTION_FACTS = ("lane_index", "lead_present", "lead_distance", "lead_rel_speed")
+CHUNKS_PER_WORKER = 4           # work items per worker: a balanced pool without losing context reuse
+RANDOM_MODELS = {"random": "builtin", "random-builtin": "builtin", "random-tiny": "tiny"}
+RANDOM_SEED = 0
+NONE_MODEL = "none"
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """One dataset evaluation run."""
+
+    task: str
+    data: str = ""
+    nuscenes_info: str = ""
+    nuscenes_root: str = ""
+    nuscenes_qa: str = ""
+    model: str = ""
+    workers: int = 1
+    stride: int = 1
+    limit: int = 0                  # at most this many samples (0 = all)
+    history: int = 0                # frames per model input (0 = the model's history_frames)
+    qa_per_sample: int = 2
+    meteor: bool = True
+    device: str = "cpu"
+
+
+# ------------------------------------------------------------------------------------------- models
+
+
+def load_model(spec: str, device: str = "cpu"):
+    """(model or None, info): a checkpoint folder, 'random'/'random-tiny' (untrained), 'none', or '' = built-in."""
+    if spec == NONE_MODEL:
+        return None, {"name": NONE_MODEL, "untrained": False, "path": None}
+    from doe_ros.model.config import DoeConfig
+    from doe_ros.model.world_model import DoeWorldModel
+
+    if spec in RANDOM_MODELS:
+        preset = RANDOM_MODELS[spec]
+        model = DoeWorldModel.random_init(getattr(DoeConfig, preset)(), seed=RANDOM_SEED)
+        return model, {"name": f"random-init {preset} (seed {RANDOM_SEED})", "untrained": True, "path": None}
+    if not spec:
+        from doe_ros.ros.session import builtin_model_candidates
+
+        found = [c for c in builtin_model_candidates() if c.is_dir()]
+        if not found:
+            raise UserError("no --model given and the built-in model is not installed (looked in "
+                            + ", ".join(str(c) for c in builtin_model_candidates())
+                            + "); pass --model CHECKPOINT, or --model random / random-tiny for an untrained model")
+        spec = str(found[0])
+    path = Path(spec)
+    if not (path / "config.json").is_file():
+        raise UserError(f"model {spec!r} is not a checkpoint folder (no config.json); expected a folder written by "
+                        "save_pretrained, 'random', 'random-tiny' or 'none'")
+    return DoeWorldModel.from_pretrained(path, device=device), {"name": path.name, "untrained": False,
+                                                                "path": str(path)}
+
+
+def model_frames(samples: Sequence) -> list:
+    """Samples (oldest first) as the model's Frames."""
+    from doe_ros.model.frame import Frame
+
+    return [Frame(image=np.asarray(s.image), stamp_ns=int(s.stamp_ns), ego_motion=s.ego_motion) for s in samples]
+
+
+# ------------------------------------------------------------------------------------------- data
+
+
+class SampleSource:
+    """Samples by global index with episode boundaries: shards (memory-mapped) or nuScenes (in memory)."""
+
+    def __init__(self, cfg: EvalConfig):
+        """Open the data named by `cfg` (UserError naming what is missing)."""
+        if cfg.data:
+            from doe_ros.data.shards import ShardDataset
+
+            self._shards = ShardDataset(cfg.data)
+            self._episodes = [self._shards.episode_range(e) for e in range(len(self._shards.episodes))]
+            self.name = str(cfg.data)
+        elif cfg.nuscenes_info:
+            from doe_ros.data.nuscenes import load_nuscenes
+
+            if not cfg.nuscenes_root:
+                raise UserError("--nuscenes-info needs --nuscenes-root (the folder holding samples/CAM_FRONT)")
+            episodes = load_nuscenes(cfg.nuscenes_info, cfg.nuscenes_root, cfg.nuscenes_qa or None)
+            self._flat = [s for e in episodes for s in e.samples]
+            self._episodes, start = [], 0
+            for e in episodes:
+                self._episodes.append(range(start, start + len(e.samples)))
+                start += len(e.samples)
+            self._shards = None
+            self.name = str(cfg.nuscenes_info)
+        else:
+            raise UserError("no data: pass --data SHARD_DIR (doe-ros world --format shards) or --nuscenes-info PKL")
+        self._starts = np.array([r.start for r in self._episodes], dtype=np.int64)
+
+    def __len__(self) -> int:
+        return self._episodes[-1].stop if self._episodes else 0
+
+    def __getitem__(self, index: int):
+        return self._shards[index] if self._shards is not None else self._flat[index]
+
+    def episode(self, index: int) -> range:
+        """The global index range of the episode holding sample `index`."""
+        return self._episodes[int(np.searchsorted(self._starts, index, side="right")) - 1]
+
+
+def sample_indices(source: SampleSource, cfg: EvalConfig) -> list[int]:
+    """The samples evaluated: every `stride`-th, at most `limit`."""
+    indices = list(range(0, len(source), max(1, cfg.stride)))
+    return indices[: cfg.limit] if cfg.limit > 0 else indices
+
+
+def chunks(indices: list[int], workers: int) -> list[list[int]]:
+    """Contiguous pieces of `indices` (consecutive samples reuse the model's context)."""
+    if not indices:
+        return []
+    n = max(1, min(len(indices), workers * CHUNKS_PER_WORKER))
+    return [list(c) for c in np.array_split(np.asarray(indices), n) if len(c)]
+
+
+# ------------------------------------------------------------------------------------------- per-sample work
+
+
+def constant_velocity_baseline(sample, steps: int) -> np.ndarray:
+    """The constant-velocity plan of a sample: its last ego motion repeated (speed ahead when unknown)."""
+    from doe_ros.eval.tracking import constant_velocity_plan
+    from doe_ros.world.config import FRAME_DT
+
+    if sample.ego_motion is not None:
+        motion = np.asarray(sample.ego_motion, dtype=np.float64)
+    else:
+        motion = np.array([float(sample.ego_speed or 0.0) * FRAME_DT, 0.0, 0.0])
+    return constant_velocity_plan(motion, steps)
+
+
+class _Worker:
+    """Per process: the data source and the model, loaded once (pool initializer)."""
+
+    source: SampleSource | None = None
+    model: Any = None
+    cfg: EvalConfig | None = None
+
+
+def _init_worker(cfg: EvalConfig, single_thread: bool = False) -> None:
+    if single_thread and cfg.model != NONE_MODEL:
+        import torch
+
+        torch.set_num_threads(1)  # W workers on W cores: no oversubscription
+    _Worker.cfg = cfg
+    _Worker.source = SampleSource(cfg)
+    _Worker.model, _ = load_model(cfg.model, cfg.device)
+
+
+def _history(source: SampleSource, index: int, history: int) -> list:
+    episode = source.episode(index)
+    return [source[j] for j in range(max(episode.start, index - history + 1), index + 1)]
+
+
+def _history_len(cfg: EvalConfig, model) -> int:
+    if cfg.history > 0:
+        return cfg.history
+    return int(model.config.history_frames) if model is not None else 1
+
+
+def _work(indices: list[int]) -> list[dict]:
+    """Evaluate one contiguous chunk of samples in this process."""
+    cfg, source, model = _Worker.cfg, _Worker.source, _Worker.model
+    out = []
+    h = _history_len(cfg, model)
+    episode = None
+    for i in indices:
+        if model is not None and source.episode(i) != episode:
+            # Stamps restart per episode: never let the model's context reuse another episode's frames.
+            episode = source.episode(i)
+            model.reset()
+        window = _history(source, i, h)
+        sample = window[-1]
+        if cfg.task == "planning":
+            steps = len(sample.future_plan)
+            item = {"index": i, "cv": constant_velocity_baseline(sample, steps)}
+            if model is not None:
+                item["model"] = np.asarray(model.plan(model_frames(window)), dtype=np.float64)[:steps]
+        elif cfg.task == "vqa":
+            item = {"index": i}
+            if model is not None:
+                frames = model_frames(window)
+                item["description"] = model.describe(frames)
+                item["answers"] = [model.answer(frames, q.question) for q in _qa_subset(sample, cfg.qa_per_sample)]
+        else:
+            item = _video_item(source, model, window, i)
+        out.append(item)
+    return out
+
+
+def _qa_subset(sample, n: int) -> list:
+    """Up to n QA pairs of a sample: counterfactual ones first (they carry labels), then the rest."""
+    qa = sorted(sample.qa, key=lambda q: q.kind != "counterfactual")
+    return qa[:n]
+
+
+def _video_item(source: SampleSource, model, window: list, index: int) -> dict:
+    """Imagined vs real frames at +0.5 s / +1.5 s, and copy-last-frame, for one sample."""
+    from doe_ros.eval.metrics import psnr, ssim
+    from doe_ros.model.image import fit_image
+
+    sample = window[-1]
+    episode = source.episode(index)
+    need = max(IMAGINE_STEPS)
+    item: dict = {"index": index}
+    if index + need >= episode.stop or not np.asarray(sample.future_valid[:need]).all():
+        item["skipped"] = f"fewer than {need} future frames in the episode"
+        return item
+    h, w = sample.image.shape[:2]
+    if model is not None:
+        w, h = int(model.config.image_width), int(model.config.image_height)
+    real = {k: fit_image(np.asarray(source[index + k].image), w, h) for k in IMAGINE_STEPS}
+    last = fit_image(np.asarray(sample.image), w, h)
+    for k in IMAGINE_STEPS:
+        item[f"copy_last_psnr_{k}"] = psnr(last, real[k])
+        item[f"copy_last_ssim_{k}"] = ssim(last, real[k])
+    item["real"] = real
+    if model is not None:
+        imagined = model.imagine(model_frames(window), np.asarray(sample.future_plan[:need], dtype=np.float64))
+        item["imagined"] = {k: imagined[k - 1] for k in IMAGINE_STEPS}
+        for k in IMAGINE_STEPS:
+            item[f"psnr_{k}"] = psnr(imagined[k - 1], real[k])
+            item[f"ssim_{k}"] = ssim(imagined[k - 1], real[k])
+    return item
+
+
+# ------------------------------------------------------------------------------------------- running
+
+
+def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
+    """Run the evaluation of `cfg`; returns the metrics dict (also what metrics.json holds)."""
+    from tqdm import tqdm
+
+    if cfg.task not in TASKS:
+        raise UserError(f"unknown eval task {cfg.task!r}; expected one of {', '.join(TASKS)}")
+    if cfg.workers < 1:
+        raise UserError(f"--workers {cfg.workers}: expected at least 1")
+    source = SampleSource(cfg)
+    indices = sample_indices(source, cfg)
+    if not indices:
+        raise UserError(f"data {source.name!r} holds no samples")
+    started = time.perf_counter()
+    pieces = chunks(indices, cfg.workers)
+    results: list[dict] = []
+    bar = tqdm(total=len(indices), desc=f"eval {cfg.task}", unit="sample", disable=not progress)
+    if cfg.workers == 1:
+        _init_worker(cfg)
+        model_info = load_model_info(cfg)
+        for piece in pieces:
+            results += _work(piece)
+            bar.update(len(piece))
+    else:
+        ctx = multiprocessing.get_context("spawn")  # torch and highway-env state never forks
+        with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg, True)) as pool:
+            for part in pool.imap(_work, pieces):
+                results += part
+                bar.update(len(part))
+        model_info = load_model_info(cfg)
+    bar.close()
+    seconds = time.perf_counter() - started
+    results.sort(key=lambda r: r["index"])
+    scorer = {"planning": _score_planning, "vqa": _score_vqa, "video": _score_video}[cfg.task]
+    metrics = scorer(source, results, cfg)
+    metrics.update(task=cfg.task, data=source.name, model=model_info, config=asdict(cfg),
+                   num_evaluated=len(results), seconds=seconds,
+                   samples_per_s=len(results) / seconds if seconds > 0 else None)
+    return metrics
+
+
+def load_model_info(cfg: EvalConfig) -> dict:
+    """The model description of a run (without loading weights twice in the parent)."""
+    if cfg.model == NONE_MODEL:
+        return {"name": NONE_MODEL, "untrained": False, "path": None}
+    if cfg.model in RANDOM_MODELS:
+        return {"name": f"random-init {RANDOM_MODELS[cfg.model]} (seed {RANDOM_SEED})", "untrained": True, "path": None}
+    return {"name": Path(cfg.model).name if cfg.model else "builtin", "untrained": False, "path": cfg.model or None}
+
+
+def _score_planning(source: SampleSource, results: list[dict], cfg: EvalConfig) -> dict:
+    from doe_ros.eval.metrics.planning import CONVENTIONS, PlanningAccumulator  # no torch import for baselines
+
+    accs = {"constant_velocity": PlanningAccumulator(), "expert": PlanningAccumulator()}
+    if any("model" in r for r in results):
+        accs["model"] = PlanningAccumulator()
+    for r in results:
+        s = source[r["index"]]
+        gt, valid, agents = s.future_plan[None], s.future_valid[None], [list(s.agents)]
+        accs["constant_velocity"].add(r["cv"][None], gt, valid, agents)
+        accs["expert"].add(gt, gt, valid, agents)
+        if "model" in accs:
+            accs["model"].add(r["model"][None], gt, valid, agents)
+    return {"planning": {name: acc.compute() for name, acc in accs.items()}, "conventions": CONVENTIONS,
+            "baselines": {"constant_velocity": "last ego motion of the history repeated over the horizon",
+                          "expert": "the ground-truth plan itself (pipeline check: L2 0, no collision)"}}
+
+
+def _score_vqa(source: SampleSource, results: list[dict], cfg: EvalConfig) -> dict:
+    from doe_ros.eval.metrics import caption_scores, counterfactual_scores, fact_accuracy
+    from doe_ros.eval.metrics.facts import DEFAULT_FACTS, FactSpec
+    from doe_ros.world.narrator import parse_facts
+
+    out: dict = {"descriptions": None, "facts": None, "answers": None, "counterfactual": None, "reasons": {}}
+    if not any("description" in r for r in results):
+        out["reasons"]["all"] = "no model (--model none): nothing generates text"
+        return out
+    preds = {str(r["index"]): r["description"] for r in results}
+    refs = {str(r["index"]): [source[r["index"]].description] for r in results}
+    usable = {k: v for k, v in refs.items() if v[0]}
+    if usable:
+        out["descriptions"] = _drop_per_sample(caption_scores({k: preds[k] for k in usable}, usable, meteor=cfg.meteor))
+    else:
+        out["reasons"]["descriptions"] = "the data has no reference descriptions"
+    specs = [s for s in DEFAULT_FACTS if s.key in DESCRIPTION_FACTS] or [FactSpec(k) for k in DESCRIPTION_FACTS]
+    truth = [source[r["index"]].facts for r in results]
+    if any(any(t.get(s.key) is not None for s in specs) for t in truth):
+        out["facts"] = fact_accuracy([parse_facts(r["description"]) for r in results], truth, specs)
+    else:
+        out["reasons"]["facts"] = "the data's facts hold none of " + ", ".join(DESCRIPTION_FACTS)
+    answers, answer_refs, cf_pred, cf_ref = {}, {}, {}, {}
+    for r in results:
+        s = source[r["index"]]
+        for j, (qa, answer) in enumerate(zip(_qa_subset(s, cfg.qa_per_sample), r["answers"])):
+            key = f"{r['index']}:{j}"
+            answers[key], answer_refs[key] = answer, [qa.answer]
+            if qa.kind == "counterfactual":
+                cf_pred[key], cf_ref[key] = answer, qa.label or qa.answer
+    if answers:
+        out["answers"] = _drop_per_sample(caption_scores(answers, answer_refs, meteor=cfg.meteor))
+    else:
+        out["reasons"]["answers"] = "the data has no QA pairs"
+    if cf_pred:
+        out["counterfactual"] = counterfactual_scores(cf_pred, cf_ref)
+    else:
+        out["reasons"]["counterfactual"] = "no counterfactual QA pairs among the evaluated ones"
+    out["examples"] = [{"index": r["index"], "generated": r["description"],
+                        "reference": source[r["index"]].description} for r in results[:5]]
+    return out
+
+
+def _drop_per_sample(scores: dict) -> dict:
+    return {k: v for k, v in scores.items() if k != "per_sample"}
+
+
+def _score_video(source: SampleSource, results: list[dict], cfg: EvalConfig) -> dict:
+    from doe_ros.eval.metrics import RandomConvFeatures, fid
+
+    scored = [r for r in results if "skipped" not in r]
+    out: dict = {"num_scored": len(scored), "num_skipped": len(results) - len(scored), "video": {}, "reasons": {}}
+    for k in IMAGINE_STEPS:
+        label = f"{k * 0.5:.1f}s"
+        for prefix, name in (("", "model"), ("copy_last_", "copy_last_frame")):
+            for metric in ("psnr", "ssim"):
+                values = [r[f"{prefix}{metric}_{k}"] for r in scored if f"{prefix}{metric}_{k}" in r]
+                key = f"{name}_{metric}_{label}"
+                out["video"][key] = float(np.mean(values)) if values else None
+                if not values:
+                    no_model = name == "model" and scored
+                    out["reasons"][key] = "no model (--model none)" if no_model else "no sample has the future frames"
+        imagined = [r["imagined"][k] for r in scored if "imagined" in r]
+        real = [r["real"][k] for r in scored if "imagined" in r]
+        key = f"model_fid_{label}"
+        if len(imagined) >= 2:
+            extractor = RandomConvFeatures()
+            out["video"][key], out["fid_extractor"] = fid(np.stack(real), np.stack(imagined), extractor)
+        else:
+            out["video"][key] = None
+            out["reasons"][key] = "FID needs at least 2 imagined frames"
+    return out
+
+
+# ------------------------------------------------------------------------------------------- report
+
+
+def write_report(metrics: dict, out: Path) -> Path:
+    """metrics.json + report.md (+ PNGs) in `out`."""
+    from doe_ros.eval.plots import bars_figure, horizon_figure
+    from doe_ros.eval.report import MarkdownReport, write_json
+
+    write_json(out / "metrics.json", metrics)
+    rep = MarkdownReport(out, f"doe-ros eval {metrics['task']}")
+    model = metrics["model"]
+    rep.text(f"Data `{metrics['data']}`, model `{model['name']}`"
+             + (" (UNTRAINED: numbers are a floor, not a result)" if model.get("untrained") else "")
+             + f", {metrics['num_evaluated']} samples in {metrics['seconds']:.1f} s.")
+    if metrics["task"] == "planning":
+        names = list(metrics["planning"])
+        for family, label in (("l2_{}s", "L2 (m), averaged ST-P3/VAD/Doe-1"),
+                              ("l2_{}s_uniad", "L2 (m), per-step UniAD"),
+                              ("collision_{}s", "collision, ST-P3 grid"),
+                              ("collision_doe1_{}s", "collision, OmniDrive grid, Doe-1 mean")):
+            rep.heading(label, 3)
+            rows = [[n, *[metrics["planning"][n].get(family.format(k)) for k in (1, 2, 3)],
+                     metrics["planning"][n].get(family.format("avg").replace("avgs", "avg")),
+                     metrics["planning"][n].get("num_samples")] for n in names]
+            rep.table(["policy", "1s", "2s", "3s", "avg", "samples"], rows)
+        series = {n.replace("_", "-"): {f"{k}s": metrics["planning"][n].get(f"l2_{k}s") for k in (1, 2, 3)}
+                  for n in names}
+        rep.figure(horizon_figure(series, "L2 (m, averaged)", "L2 vs horizon"), "l2_vs_horizon")
+    elif metrics["task"] == "vqa":
+        for section in ("descriptions", "answers"):
+            scores = metrics.get(section)
+            if scores:
+                rep.heading(section, 3)
+                keys = [k for k in ("BLEU-4", "ROUGE-L", "CIDEr-D", "METEOR") if k in scores]
+                rep.table(keys, [[scores[k] for k in keys]])
+        if metrics.get("facts"):
+            rep.heading("fact accuracy", 3)
+            rep.table(["fact", "accuracy", "compared"],
+                      [[k, v["accuracy"], v["compared"]] for k, v in metrics["facts"]["per_fact"].items()])
+        if metrics.get("counterfactual"):
+            cf = metrics["counterfactual"]
+            rep.heading(cf["label"], 3)
+            rep.table(["category", "AP", "AR"], [[c, v["ap"], v["ar"]] for c, v in cf["per_category"].items()])
+        if metrics.get("examples"):
+            rep.heading("examples", 3)
+            rep.table(["sample", "generated", "reference"],
+                      [[e["index"], e["generated"], e["reference"]] for e in metrics["examples"]])
+    else:
+        v = metrics["video"]
+        rep.table(["metric", "model", "copy-last-frame"],
+                  [[f"{m} {t}", v.get(f"model_{m}_{t}"), v.get(f"copy_last_frame_{m}_{t}")]
+                   for m in ("psnr", "ssim") for t in ("0.5s", "1.5s")])
+        rep.text(f"FID (+0.5 s / +1.5 s): {v.get('model_fid_0.5s')} / {v.get('model_fid_1.5s')} "
+                 f"({metrics.get('fid_extractor', 'n/a')})")
+        values = {"model": {k: v.get(f"model_{k}") for k in ("psnr_0.5s", "psnr_1.5s")},
+                  "copy-last": {k: v.get(f"copy_last_frame_{k}") for k in ("psnr_0.5s", "psnr_1.5s")}}
+        rep.figure(bars_figure(values, ["psnr_0.5s", "psnr_1.5s"], "PSNR (dB)"), "psnr")
+    for key, reason in (metrics.get("reasons") or {}).items():
+        rep.text(f"`{key}`: not computed ({reason})")
+    return rep.save()
+
+
+def headline(metrics: dict) -> dict:
+    """The few numbers printed on stdout."""
+    task = metrics["task"]
+    if task == "planning":
+        return {name: {k: m.get(k) for k in ("l2_1s", "l2_2s", "l2_3s", "l2_avg", "collision_avg", "num_samples")}
+                for name, m in metrics["planning"].items()}
+    if task == "vqa":
+        d = metrics.get("descriptions") or {}
+        return {"descriptions": {k: d.get(k) for k in ("BLEU-4", "ROUGE-L", "CIDEr-D", "METEOR")},
+                "facts_overall": (metrics.get("facts") or {}).get("overall")}
+    return metrics["video"]
+
+
+# ------------------------------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """`doe-ros eval planning|vqa|video --data DIR [--model M] [--workers W] ...`."""
+    parser.add_argument("task", choices=TASKS, help="what to evaluate")
+    parser.add_argument("--data", default="", help="shard folder (doe-ros world --format shards)")
+    parser.add_argument("--nuscenes-info", default="", help="nuScenes/OmniDrive info pickle (instead of --data)")
+    parser.add_argument("--nuscenes-root", default="", help="nuScenes data root (with samples/CAM_FRONT)")
+    parser.add_argument("--nuscenes-qa", default="", help="OmniDrive QA root (desc/, vqa/, conv/)")
+    parser.add_argument("--model", default="",
+                        help="checkpoint folder; 'random' / 'random-tiny' (untrained), 'none' (baselines only); "
+                             "default: the built-in model")
+    parser.add_argument("--workers", type=int, default=1, help="processes (each loads the model once)")
+    parser.add_argument("--stride", type=int, default=1, help="evaluate every n-th sample")
+    parser.add_argument("--limit", type=int, default=0, help="at most this many samples (0 = all)")
+    parser.add_argument("--history", type=int, default=0, help="frames per input (0 = the model's history)")
+    parser.add_argument("--qa-per-sample", type=int, default=2, help="vqa: QA pairs asked per sample")
+    parser.add_argument("--no-meteor", action="store_true", help="vqa: skip METEOR (saves the JVM start)")
+    parser.add_argument("--device", default="cpu", help="torch device of the model")
+    parser.add_argument("--out", default="", help="output folder (default out/eval_TASK)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Evaluate, write metrics.json + report.md, print the headline JSON."""
+    import json
+
+    from doe_ros.eval.report import jsonable
+
+    cfg = EvalConfig(task=args.task, data=args.data, nuscenes_info=args.nuscenes_info,
+                     nuscenes_root=args.nuscenes_root, nuscenes_qa=args.nuscenes_qa, model=args.model,
+                     workers=args.workers, stride=args.stride, limit=args.limit, history=args.history,
+                     qa_per_sample=args.qa_per_sample, meteor=not args.no_meteor, device=args.device)
+    metrics = evaluate(cfg, progress=not args.no_progress)
+    out = Path(args.out or os.path.join("out", f"eval_{args.task}"))
+    report = write_report(metrics, out)
+    print(json.dumps(jsonable({"task": cfg.task, "model": metrics["model"]["name"], "samples": metrics["num_evaluated"],
+                               "samples_per_s": metrics["samples_per_s"], "report": str(report),
+                               "headline": headline(metrics)}), sort_keys=True))
+    return 0

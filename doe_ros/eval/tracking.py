@@ -1,0 +1,137 @@
+"""Kinematic plan tracking: the ego follows a planned trajectory with steering and acceleration limits.
+
+A plan is (p, 3) cumulative ego-frame poses at +0.5 s ... (DESIGN.md). Each 0.5 s step the tracker
+picks one longitudinal acceleration that would reach the first waypoint's arc length in time (clipped to
+the limits, never reversing), and steers a kinematic bicycle by pure pursuit towards the first waypoint
+(the second once the first is closer than `lookahead_min`), with a steering angle and rate limit. It
+integrates at `dt` and returns the executed motion (dx, dy, dyaw) of the step in the start ego frame:
+exactly what `WorldSim.step_motion` takes. So a model's plan is never teleported: impossible plans are
+followed as far as a car could.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Vehicle limits and integration settings of the tracker."""
+
+    wheelbase: float = 2.7          # m, a mid-size car
+    max_steer: float = 0.6          # rad (~34 deg) at the front wheels
+    max_steer_rate: float = 0.8     # rad/s
+    max_accel: float = 3.0          # m/s^2
+    max_decel: float = 6.0          # m/s^2 (braking)
+    max_speed: float = 40.0         # m/s
+    lookahead_min: float = 2.0      # m; closer targets are passed over for the next waypoint
+    step_s: float = 0.5             # s between plan waypoints (2 Hz)
+    dt: float = 0.05                # s integration step
+
+
+@dataclass(frozen=True)
+class TrackStep:
+    """What one tracked 0.5 s step did."""
+
+    motion: np.ndarray      # (3,) dx, dy, dyaw in the ego frame at the step start
+    speed: float            # m/s at the end of the step
+    accel: float            # m/s^2 commanded over the step (after limits)
+    steer: float            # rad at the end of the step
+    max_abs_steer: float    # rad, largest steering angle during the step
+    max_steer_rate: float   # rad/s, largest steering rate during the step
+    path: np.ndarray        # (n + 1, 3) integrated poses in the start ego frame, start included
+
+
+def arc_length(x: float, y: float) -> float:
+    """Length of the circular arc from the origin (heading +x) to (x, y): chord * theta / sin(theta)."""
+    chord = math.hypot(x, y)
+    if chord < 1e-9:
+        return 0.0
+    theta = math.atan2(y, x)  # half the turning angle of the arc
+    if abs(theta) < 1e-6:
+        return chord
+    if abs(theta) >= math.pi / 2:  # behind or beside: the arc would be a U-turn; use the chord
+        return chord
+    return chord * theta / math.sin(theta)
+
+
+class PlanTracker:
+    """Stateful tracker: keeps the speed and steering angle between steps."""
+
+    def __init__(self, config: TrackerConfig = TrackerConfig(), speed: float = 0.0):
+        """Start at `speed` m/s with straight wheels."""
+        self.config = config
+        self.speed = float(speed)
+        self.steer = 0.0
+
+    def reset(self, speed: float) -> None:
+        """New episode: speed `speed`, wheels straight."""
+        self.speed, self.steer = float(speed), 0.0
+
+    def step(self, plan: np.ndarray) -> TrackStep:
+        """Follow `plan` (p >= 1, 2|3) for one step; returns the executed motion and the controls."""
+        cfg = self.config
+        plan = np.asarray(plan, dtype=np.float64)
+        if plan.ndim != 2 or plan.shape[0] < 1 or plan.shape[1] < 2 or not np.all(np.isfinite(plan[:, :2])):
+            raise ValueError(f"plan must be a finite (p >= 1, 2|3) array, got shape {plan.shape}")
+        target = plan[0, :2]
+        v0 = self.speed
+        # Constant acceleration that covers the arc to waypoint 1 in one step: s = v0 T + a T^2 / 2.
+        s = arc_length(*target) if target[0] > 0 else 0.0
+        accel = 2.0 * (s - v0 * cfg.step_s) / cfg.step_s ** 2
+        accel = float(np.clip(accel, -cfg.max_decel, cfg.max_accel))
+        n = int(round(cfg.step_s / cfg.dt))
+        x = y = yaw = 0.0
+        v, delta = v0, self.steer
+        path = [(0.0, 0.0, 0.0)]
+        max_abs_steer, max_rate = abs(delta), 0.0
+        for _ in range(n):
+            aim = self._aim(plan, x, y, yaw)
+            if aim is not None:
+                lx, ly = aim
+                curvature = 2.0 * ly / (lx * lx + ly * ly)
+                wanted = math.atan(cfg.wheelbase * curvature)
+            else:
+                wanted = 0.0
+            wanted = float(np.clip(wanted, -cfg.max_steer, cfg.max_steer))
+            change = float(np.clip(wanted - delta, -cfg.max_steer_rate * cfg.dt, cfg.max_steer_rate * cfg.dt))
+            delta += change
+            max_rate = max(max_rate, abs(change) / cfg.dt)
+            max_abs_steer = max(max_abs_steer, abs(delta))
+            v_next = float(np.clip(v + accel * cfg.dt, 0.0, cfg.max_speed))
+            v_mid = 0.5 * (v + v_next)  # trapezoid: exact distance under constant acceleration
+            yaw_mid = yaw + 0.5 * v_mid / cfg.wheelbase * math.tan(delta) * cfg.dt
+            x += v_mid * math.cos(yaw_mid) * cfg.dt
+            y += v_mid * math.sin(yaw_mid) * cfg.dt
+            yaw += v_mid / cfg.wheelbase * math.tan(delta) * cfg.dt
+            v = v_next
+            path.append((x, y, yaw))
+        self.speed, self.steer = v, delta
+        return TrackStep(motion=np.array([x, y, yaw]), speed=v, accel=(v - v0) / cfg.step_s, steer=delta,
+                         max_abs_steer=max_abs_steer, max_steer_rate=max_rate, path=np.array(path))
+
+    def _aim(self, plan: np.ndarray, x: float, y: float, yaw: float) -> tuple[float, float] | None:
+        """The pursuit target in the current vehicle frame: the first waypoint ahead beyond lookahead_min."""
+        c, s = math.cos(yaw), math.sin(yaw)
+        for px, py in plan[:, :2]:
+            dx, dy = px - x, py - y
+            lx, ly = c * dx + s * dy, -s * dx + c * dy
+            if lx > 0 and math.hypot(lx, ly) >= self.config.lookahead_min:
+                return lx, ly
+        return None
+
+
+def constant_velocity_plan(motion: np.ndarray, steps: int) -> np.ndarray:
+    """(steps, 3) cumulative poses repeating `motion` (dx, dy, dyaw) per step: the constant-velocity baseline."""
+    motion = np.asarray(motion, dtype=np.float64).reshape(3)
+    out = np.zeros((steps, 3))
+    pose = np.zeros(3)
+    for k in range(steps):
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        pose = np.array([pose[0] + c * motion[0] - s * motion[1], pose[1] + s * motion[0] + c * motion[1],
+                         pose[2] + motion[2]])
+        out[k] = pose
+    return out

@@ -1,0 +1,264 @@
+"""What perception, planner and predictor share: camera + odometry inputs, latest-frame slot, diagnostics.
+
+The camera callbacks only store the newest message in a one-element slot (an unprocessed message that is
+overwritten counts as dropped) and wake the inference callback, which runs in its own
+MutuallyExclusiveCallbackGroup: on a MultiThreadedExecutor a slow model drops frames and never queues
+them, while odometry, questions and diagnostics keep flowing. Subclasses convert the session's results
+into messages in `process()`.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from abc import ABCMeta, abstractmethod
+from typing import Any
+
+from nav_msgs.msg import Odometry
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import Header
+
+from doe_ros.ros import params
+from doe_ros.ros.convert import ns_to_time, odometry_pose, time_to_ns
+from doe_ros.ros.diagnostics import ERROR, OK, WARN, DiagnosticsUpdater, FrameCounters, LatencyStats, Report
+from doe_ros.ros.image_conv import ImageError, compressed_to_rgb, image_to_rgb
+from doe_ros.ros.session import NS_PER_S, STREAM_RESTART_S, DriveSession, SessionConfig
+
+# Camera: only the newest frame matters (reference/ros2_conventions.md, "Keep only the latest frame").
+CAMERA_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
+# Odometry is cheap and every sample helps the ego-motion interpolation; best effort matches any publisher.
+ODOM_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
+OUTPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+WARN_EVERY_S = 5.0  # one warning per kind of bad input per this many seconds
+COMPRESSED_SUFFIX = "/compressed"  # image_transport's sub-topic for sensor_msgs/CompressedImage
+SHUTDOWN_WAIT_S = 60.0  # longest destroy_node waits for an inference in flight
+
+
+class LatestSlot:
+    """One-element mailbox: `put` replaces what is there (returns True when that was unread)."""
+
+    def __init__(self) -> None:
+        self._item: Any = None
+        self._lock = threading.Lock()
+
+    def put(self, item: Any) -> bool:
+        """Store `item`; True when an unread item was overwritten (a dropped frame)."""
+        with self._lock:
+            dropped = self._item is not None
+            self._item = item
+            return dropped
+
+    def take(self) -> Any:
+        """The stored item (None when empty); empties the slot."""
+        with self._lock:
+            item, self._item = self._item, None
+            return item
+
+
+class ThrottledLog:
+    """At most one log line per kind of event per `period` seconds, with the count of suppressed ones."""
+
+    def __init__(self, period: float = WARN_EVERY_S):
+        self._period = period
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, log: Any, kind: str, message: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(kind, -float("inf")) < self._period:
+                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+                return
+            self._last[kind] = now
+            skipped = self._suppressed.pop(kind, 0)
+        log(message + (f" ({skipped} more since the last warning)" if skipped else ""))
+
+
+class CameraNode(Node, metaclass=ABCMeta):
+    """Base node: declares parameters, joins the process's DriveSession, feeds it camera frames."""
+
+    TASK = "inference"
+    SAMPLING: tuple[str, ...] = ()  # sampling parameter groups this node declares (params.SAMPLING_FIELDS)
+
+    def __init__(self, node_name: str, node_params: list[params.ParamSpec], **kwargs: Any):
+        super().__init__(node_name, **kwargs)
+        self.session: DriveSession | None = None
+        try:
+            self._setup(node_params)
+        except BaseException:
+            self.destroy_node()
+            raise
+
+    def _setup(self, node_params: list[params.ParamSpec]) -> None:
+        params.declare(self, [*params.SESSION, *params.CAMERA, *node_params])
+        self.session = DriveSession.get_or_create(SessionConfig.from_params(params.values(self, params.SESSION)))
+        sampling = params.sampling_specs(self.SAMPLING, self.session.sampling_defaults())
+        if sampling:
+            params.declare(self, sampling)
+            self.session.set_sampling(params.sampling_changes(self.get_parameters([s.name for s in sampling])))
+        self.add_post_set_parameters_callback(self._on_params_set)
+        self.counters = FrameCounters()
+        self.latency = LatencyStats()
+        self._slot = LatestSlot()
+        self._warn = ThrottledLog()
+        self._last_stamp_ns: int | None = None
+        self._busy = threading.Lock()
+        self._closing = False
+        self._reported = {"errors": 0, "rejected": 0}
+
+        self.inference_group = MutuallyExclusiveCallbackGroup()
+        input_group = MutuallyExclusiveCallbackGroup()
+        self.create_outputs()
+        image_topic = self.get_parameter("image_topic").value
+        self.create_subscription(Image, image_topic, self._on_image, CAMERA_QOS, callback_group=input_group)
+        # image_transport convention: the compressed stream is a sub-topic of the (remapped) base topic.
+        compressed_topic = self.resolve_topic_name(image_topic) + COMPRESSED_SUFFIX
+        self.create_subscription(CompressedImage, compressed_topic, self._on_compressed, CAMERA_QOS, callback_group=input_group)
+        self.create_subscription(Odometry, self.get_parameter("odom_topic").value, self._on_odom, ODOM_QOS, callback_group=input_group)
+        max_rate = float(self.get_parameter("max_rate").value)
+        if max_rate > 0:
+            self._wake = None
+            self.create_timer(1.0 / max_rate, self._infer, callback_group=self.inference_group)
+        else:
+            self._wake = self.create_guard_condition(self._infer, callback_group=self.inference_group)
+        self.diagnostics = DiagnosticsUpdater(
+            self,
+            hardware_id=f"{self.session.model_name}@{self.session.device}",
+            period=float(self.get_parameter("diagnostic_updater.period").value),
+            callback_group=MutuallyExclusiveCallbackGroup(),
+        )
+        self.diagnostics.add(self.TASK, self._report)
+        self.get_logger().info(
+            f"ready: model {self.session.model_name!r} on {self.session.device}, camera "
+            f"{self.resolve_topic_name(image_topic)} (+{COMPRESSED_SUFFIX})"
+        )
+
+    # --- subclass interface ----------------------------------------------------------------------
+
+    @abstractmethod
+    def create_outputs(self) -> None:
+        """Create publishers (and extra subscriptions) of the node."""
+
+    @abstractmethod
+    def process(self, key: int, header: Header) -> bool:
+        """Run the node's task on session frame `key` and publish; False when the frame is skipped."""
+
+    # --- callbacks -------------------------------------------------------------------------------
+
+    def _on_image(self, msg: Image) -> None:
+        self._store(msg, image_to_rgb)
+
+    def _on_compressed(self, msg: CompressedImage) -> None:
+        self._store(msg, compressed_to_rgb)
+
+    def _store(self, msg: Any, convert: Any) -> None:
+        received = time.monotonic()
+        self.counters.bump("received")
+        if self._slot.put((msg, convert, received)):
+            self.counters.bump("dropped")
+        if self._wake is not None:
+            self._wake.trigger()
+
+    def _on_odom(self, msg: Odometry) -> None:
+        self.session.add_odometry(*odometry_pose(msg))
+
+    def _infer(self) -> None:
+        with self._busy:  # destroy_node waits for an inference in flight
+            if self._closing:
+                return
+            item = self._slot.take()
+            if item is not None:
+                self._run(*item)
+
+    def _run(self, msg: Any, convert: Any, received: float) -> None:
+        try:
+            stamp_ns = self._check_stamp(time_to_ns(msg.header.stamp))
+            shared = self.session.shared_frame(stamp_ns, self._last_stamp_ns)
+            rgb = convert(msg) if shared is None else None
+        except ImageError as err:
+            self.counters.fail("rejected", str(err))
+            self._warn(self.get_logger().warning, err.kind, f"rejected camera frame: {err}")
+            return
+        header = msg.header
+        try:
+            if shared is None:
+                key = self.session.observe(rgb, stamp_ns, received)
+            else:  # join the frame another node of this process works on: its results are shared
+                key = shared
+                self.session.count_shared()
+                header = Header(stamp=ns_to_time(key), frame_id=msg.header.frame_id)
+                received = self.session.received_at(key)
+            with self.session.working_on(key):
+                published = self.process(key, header)
+        except Exception as err:  # a model failure must not kill the node; it is counted and reported
+            self.counters.fail("errors", f"{type(err).__name__}: {err}")
+            self._warn(self.get_logger().error, f"error:{type(err).__name__}", f"{self.TASK} failed: {type(err).__name__}: {err}")
+            return
+        self._last_stamp_ns = key
+        if published:
+            self.latency.add(time.monotonic() - received)
+            self.counters.bump("processed")
+        else:
+            self.counters.bump("skipped")
+
+    def _check_stamp(self, stamp_ns: int) -> int:
+        last = self._last_stamp_ns
+        if last is not None and stamp_ns == last:
+            raise ImageError("duplicate_stamp", f"frame stamp {stamp_ns} ns repeats the previous frame's stamp")
+        if last is not None and 0 < last - stamp_ns <= STREAM_RESTART_S * NS_PER_S:
+            raise ImageError("stamp_backwards", f"frame stamp {stamp_ns} ns is older than the previous frame ({last} ns)")
+        return stamp_ns
+
+    def _on_params_set(self, changed: list[Parameter]) -> None:
+        sampling = params.sampling_changes(changed)
+        if sampling:
+            self.session.set_sampling(sampling)
+        for p in changed:
+            if p.name == "diagnostic_updater.period":
+                self.diagnostics.set_period(float(p.value))
+        self.get_logger().info("parameters set: " + ", ".join(f"{p.name}={p.value!r}" for p in changed))
+
+    # --- diagnostics -----------------------------------------------------------------------------
+
+    def _report(self) -> Report:
+        c = self.counters.snapshot()
+        latency = self.latency.percentiles()
+        level, message = OK, "ok"
+        if c["errors"] > self._reported["errors"]:
+            level, message = ERROR, f"{self.TASK} failed: {c['last_error']}"
+        elif c["rejected"] > self._reported["rejected"]:
+            level, message = WARN, f"rejected malformed camera frames: {c['last_error']}"
+        elif c["received"] == 0:
+            message = "waiting for camera frames"
+        self._reported = {"errors": c["errors"], "rejected": c["rejected"]}
+        values: dict[str, object] = {
+            "latency p50 (ms)": f"{latency[0] * 1e3:.1f}" if latency else "n/a",
+            "latency p95 (ms)": f"{latency[1] * 1e3:.1f}" if latency else "n/a",
+            "frames received": c["received"],
+            "frames processed": c["processed"],
+            "frames dropped": c["dropped"],
+            "frames rejected": c["rejected"],
+            "frames skipped": c["skipped"],
+            "inference errors": c["errors"],
+            "last error": c["last_error"],
+            "model": self.session.model_name,
+            "device": self.session.device,
+        }
+        values.update({f"session {k}": v for k, v in self.session.snapshot().items()})
+        return level, message, values
+
+    def destroy_node(self) -> None:
+        """Wait for an inference in flight, release the session (the last node frees the model), destroy."""
+        self._closing = True
+        busy = getattr(self, "_busy", None)
+        if busy is not None and busy.acquire(timeout=SHUTDOWN_WAIT_S):
+            busy.release()
+        if self.session is not None:
+            self.session.release()
+            self.session = None
+        super().destroy_node()

@@ -1,0 +1,452 @@
+"""DriveSession: the one world model of a process, the rolling camera history and per-frame results.
+
+Nodes in one process share a session (`DriveSession.get_or_create(config)`), so each camera frame is
+turned into a `Frame` once, its description is generated once (the planner reuses what perception
+generated, or generates it first itself), its plan once (the predictor imagines along the planner's
+plan) - whichever node asks first computes, the others wait on the model lock and read the cache.
+A node alone computes what it needs. Ego motion for the history comes from odometry between frame
+stamps when odometry arrives, else from the session's own executed plan (its first waypoint).
+
+No rclpy here: nodes convert messages and call this class.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from doe_ros.errors import UserError
+from doe_ros.model.frame import Frame
+
+NS_PER_S = 1_000_000_000
+# A frame counts as a new history frame when at least this fraction of history_period has passed
+# since the previous one (camera jitter must not halve a 2 Hz history).
+KEYFRAME_TOLERANCE = 0.9
+# A stamp this far before the newest history frame starts a new stream (a bag played again): the history
+# restarts. Nearer than that it is a late frame and keeps the history.
+STREAM_RESTART_S = 1.0
+# A node about to start on a new frame joins a frame another node of the process is working on right now
+# (however old: it is at most one inference old), or one finished at most this much older: the work is
+# shared, and its output comes sooner and no staler than a fresh frame's would (that one would wait for
+# the model lock, then be computed from scratch).
+SHARE_WINDOW_S = 1.0
+MAX_ENTRIES = 16  # per-frame results kept for nodes lagging behind the newest frame
+ODOM_BUFFER = 4096  # odometry samples kept (40 s at 100 Hz)
+ODOM_MAX_GAP_S = 0.25  # farthest an odometry sample may be from a frame stamp to be used for it
+ODOM_WAIT_S = 0.05  # how long a frame waits for odometry at its stamp when odometry is flowing
+ODOM_ACTIVE_S = 2.0  # odometry counts as flowing when a sample arrived this recently (monotonic)
+DTYPES = {"auto": None, "float32": "float32", "bfloat16": "bfloat16", "float16": "float16"}
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """What a session is created from (the nodes' read-only parameters)."""
+
+    model_path: str = ""
+    device: str = "cpu"
+    dtype: str = "auto"
+    history_frames: int = 5
+    history_period: float = 0.5
+
+    @classmethod
+    def from_params(cls, params: dict[str, Any]) -> SessionConfig:
+        """From a node's parameter dict (extra keys are ignored)."""
+        return cls(**{f.name: params[f.name] for f in fields(cls) if f.name in params})
+
+
+def builtin_model_candidates() -> list[Path]:
+    """Where the built-in model is looked for: the installed share folder, then the repository."""
+    import sys
+
+    repo = Path(__file__).resolve().parents[2]
+    return [Path(sys.prefix) / "share" / "doe_ros" / "models" / "doe_builtin", repo / "models" / "doe_builtin"]
+
+
+def resolve_model_path(model_path: str, builtin: list[Path] | None = None) -> Path:
+    """The checkpoint folder for a `model_path` parameter ('' = the first existing `builtin` candidate,
+    default `builtin_model_candidates()`); UserError if absent."""
+    if model_path:
+        path = Path(model_path).expanduser()
+        if not path.exists():
+            raise UserError(f"model checkpoint {str(path)!r} does not exist; expected a folder with config.json and weights")
+        if not path.is_dir():
+            raise UserError(f"model checkpoint {str(path)!r} is not a folder; expected a folder with config.json and weights")
+        return path
+    candidates = builtin_model_candidates() if builtin is None else builtin
+    for candidate in candidates:
+        if candidate.is_dir():
+            return candidate
+    tried = ", ".join(repr(str(c)) for c in candidates)
+    raise UserError(f"no model_path given and the built-in model is not installed (looked in {tried}); "
+                    "pass -p model_path:=<checkpoint folder>")
+
+
+def load_model(path: Path, device: str, dtype: str) -> Any:
+    """DoeWorldModel.from_pretrained with one UserError naming the folder for any failure."""
+    import torch
+
+    from doe_ros.model.world_model import DoeWorldModel
+
+    torch_dtype = None if DTYPES[dtype] is None else getattr(torch, DTYPES[dtype])
+    try:
+        return DoeWorldModel.from_pretrained(str(path), device=device, dtype=torch_dtype)
+    except UserError as err:
+        message = str(err)
+        raise UserError(message if str(path) in message else f"cannot load model checkpoint {str(path)!r}: {message}") from None
+    except Exception as err:  # a corrupt checkpoint fails in json, safetensors or torch: all mean "bad folder"
+        raise UserError(f"cannot load model checkpoint {str(path)!r}: {type(err).__name__}: {err}") from None
+
+
+def relative_motion(p0: tuple[float, float, float], p1: tuple[float, float, float]) -> np.ndarray:
+    """(dx, dy, dyaw) taking planar pose p0 = (x, y, yaw) to p1, in p0's ego frame."""
+    dx, dy = p1[0] - p0[0], p1[1] - p0[1]
+    c, s = math.cos(p0[2]), math.sin(p0[2])
+    dyaw = math.atan2(math.sin(p1[2] - p0[2]), math.cos(p1[2] - p0[2]))
+    return np.array([c * dx + s * dy, -s * dx + c * dy, dyaw], dtype=np.float64)
+
+
+class OdometryBuffer:
+    """Recent planar odometry poses; `pose_at(stamp)` interpolates between the two samples around it."""
+
+    def __init__(self, size: int = ODOM_BUFFER):
+        self._stamps: deque[int] = deque(maxlen=size)
+        self._poses: deque[tuple[float, float, float]] = deque(maxlen=size)
+        self.last_arrival = -math.inf  # monotonic seconds
+
+    def add(self, stamp_ns: int, x: float, y: float, yaw: float) -> bool:
+        """Append a sample; older-or-equal stamps (the same odometry seen by another node) are ignored."""
+        if self._stamps and stamp_ns <= self._stamps[-1]:
+            return False
+        self._stamps.append(int(stamp_ns))
+        self._poses.append((float(x), float(y), float(yaw)))
+        self.last_arrival = time.monotonic()
+        return True
+
+    @property
+    def latest_stamp(self) -> int | None:
+        """Stamp of the newest sample."""
+        return self._stamps[-1] if self._stamps else None
+
+    def pose_at(self, stamp_ns: int) -> tuple[float, float, float] | None:
+        """Pose at `stamp_ns`, None when no sample is within ODOM_MAX_GAP_S on both sides (or one side)."""
+        if not self._stamps:
+            return None
+        stamps = np.fromiter(self._stamps, dtype=np.int64, count=len(self._stamps))
+        i = int(np.searchsorted(stamps, stamp_ns))
+        gap = ODOM_MAX_GAP_S * NS_PER_S
+        if i < len(stamps) and stamps[i] == stamp_ns:
+            return self._poses[i]
+        if 0 < i < len(stamps):
+            t0, t1 = stamps[i - 1], stamps[i]
+            if t1 - t0 > 2 * gap:
+                return None
+            a = (stamp_ns - t0) / (t1 - t0)
+            (x0, y0, th0), (x1, y1, th1) = self._poses[i - 1], self._poses[i]
+            dth = math.atan2(math.sin(th1 - th0), math.cos(th1 - th0))
+            return x0 + a * (x1 - x0), y0 + a * (y1 - y0), th0 + a * dth
+        nearest = 0 if i == 0 else len(stamps) - 1
+        return self._poses[nearest] if abs(int(stamps[nearest]) - stamp_ns) <= gap else None
+
+
+@dataclass
+class _Entry:
+    """One camera frame and what was computed for it."""
+
+    stamp_ns: int
+    image: np.ndarray
+    received: float = 0.0  # monotonic seconds when the first node received the message
+    workers: int = 0  # nodes working on this frame right now
+    frame: Frame | None = None  # built (ego motion resolved) when first needed
+    description: str | None = None
+    plan: np.ndarray | None = None
+    imagined: dict[bytes, list[np.ndarray]] = field(default_factory=dict)
+
+
+@dataclass
+class SessionStats:
+    """Model calls vs cache hits per task: how much work the nodes of a process shared."""
+
+    frames: int = 0
+    shared_frames: int = 0  # a node joined a frame another node was working on
+    describe_calls: int = 0
+    describe_hits: int = 0
+    plan_calls: int = 0
+    plan_hits: int = 0
+    imagine_calls: int = 0
+    imagine_hits: int = 0
+    answer_calls: int = 0
+    motion_odom: int = 0
+    motion_plan: int = 0
+    motion_none: int = 0
+
+
+class DriveSession:
+    """The process-wide world model + camera history; thread-safe (one lock around the model)."""
+
+    _instance: DriveSession | None = None
+    _instance_lock = threading.Lock()
+
+    def __init__(self, config: SessionConfig):
+        self.config = config
+        self.model_path = resolve_model_path(config.model_path)
+        self.model = load_model(self.model_path, config.device, config.dtype)
+        self.model_name = self.model_path.name
+        self.device = config.device
+        # The model keeps at most its own history_frames of context; more would be encoded for nothing.
+        self.history_frames = min(config.history_frames, int(self.model.config.history_frames))
+        self.plan_dt_s = float(self.model.config.step_s)
+        self.stats = SessionStats()
+        self._users = 0
+        self._model_lock = threading.RLock()  # describe() runs inside plan()
+        self._state = threading.Condition()  # guards entries, history and odometry
+        self._entries: OrderedDict[int, _Entry] = OrderedDict()
+        self._history: deque[_Entry] = deque(maxlen=2 * self.history_frames)
+        self._odom = OdometryBuffer()
+
+    # --- lifetime --------------------------------------------------------------------------------
+
+    @classmethod
+    def get_or_create(cls, config: SessionConfig) -> DriveSession:
+        """The process's session: created (model loaded) on first use, shared after; counts users.
+
+        A second config that differs from the first is a UserError: one model per process.
+        """
+        with cls._instance_lock:
+            session = cls._instance
+            if session is None:
+                session = cls._instance = cls(config)
+            elif session.config != config:
+                diff = [f"{f.name}={getattr(config, f.name)!r} (session has {getattr(session.config, f.name)!r})"
+                        for f in fields(config) if getattr(config, f.name) != getattr(session.config, f.name)]
+                raise UserError("a DriveSession with other parameters already runs in this process: " + ", ".join(diff))
+            session._users += 1
+            return session
+
+    def release(self) -> None:
+        """One user is done; the last one frees the model so a later get_or_create loads afresh."""
+        with DriveSession._instance_lock:
+            self._users -= 1
+            if self._users <= 0 and DriveSession._instance is self:
+                DriveSession._instance = None
+
+    # --- inputs ----------------------------------------------------------------------------------
+
+    def add_odometry(self, stamp_ns: int, x: float, y: float, yaw: float) -> None:
+        """One odometry pose (odom frame); duplicates from other nodes of the process are ignored."""
+        with self._state:
+            if self._odom.add(stamp_ns, x, y, yaw):
+                self._state.notify_all()
+
+    def shared_frame(self, stamp_ns: int, newer_than: int | None) -> int | None:
+        """The newest frame already in the session that a node taking frame `stamp_ns` should work on instead.
+
+        Candidates are older than `stamp_ns`, newer than `newer_than` (the node's last frame), and either
+        being worked on (see `working_on`) or at most SHARE_WINDOW_S older; None when there is none (the
+        node then observes its own frame).
+        """
+        with self._state:
+            for key, entry in reversed(self._entries.items()):
+                if key == stamp_ns:
+                    return None  # already in the session: just use it
+                recent = stamp_ns - key <= SHARE_WINDOW_S * NS_PER_S
+                if key < stamp_ns and (entry.workers > 0 or recent) and (newer_than is None or key > newer_than):
+                    return key
+            return None
+
+    @contextmanager
+    def working_on(self, key: int) -> Iterator[None]:
+        """Mark frame `key` as being worked on by a node (other nodes may then join it)."""
+        entry = self._entry(key)
+        with self._state:
+            entry.workers += 1
+        try:
+            yield
+        finally:
+            with self._state:
+                entry.workers -= 1
+
+    def count_shared(self) -> None:
+        """A node joined another node's frame (see shared_frame)."""
+        self._count("shared_frames")
+
+    def received_at(self, key: int) -> float:
+        """Monotonic time the first node of the process received frame `key`."""
+        return self._entry(key).received
+
+    def observe(self, image: np.ndarray, stamp_ns: int, received: float | None = None) -> int:
+        """Register a camera frame (HxWx3 uint8 RGB) received at monotonic `received`; returns its key (the
+        stamp). Idempotent per stamp."""
+        with self._state:
+            if stamp_ns in self._entries:
+                self._entries.move_to_end(stamp_ns)
+                return stamp_ns
+            last = self._history[-1].stamp_ns if self._history else None
+            if last is not None and last - stamp_ns > STREAM_RESTART_S * NS_PER_S:
+                self._history.clear()
+                last = None
+            min_gap = self.config.history_period * KEYFRAME_TOLERANCE * NS_PER_S
+            keyframe = last is None or stamp_ns - last >= min_gap
+            entry = _Entry(stamp_ns=stamp_ns, image=image, received=time.monotonic() if received is None else received)
+            self._entries[stamp_ns] = entry
+            while len(self._entries) > MAX_ENTRIES:
+                self._entries.popitem(last=False)
+            if keyframe:
+                self._history.append(entry)
+            self.stats.frames += 1
+            return stamp_ns
+
+    # --- model tasks -----------------------------------------------------------------------------
+
+    def describe(self, key: int) -> str:
+        """The description of frame `key` (generated once per frame, shared by every node)."""
+        entry = self._entry(key)
+        if entry.description is not None:
+            self._count("describe_hits")
+            return entry.description
+        with self._model_lock:
+            if entry.description is None:
+                frames = self._frames(entry)
+                entry.description = self.model.describe(frames)
+                self._count("describe_calls")
+            else:
+                self._count("describe_hits")
+        return entry.description
+
+    def plan(self, key: int) -> np.ndarray:
+        """(p, 3) waypoints of frame `key`; the frame's description is generated first (or reused)."""
+        entry = self._entry(key)
+        if entry.plan is not None:
+            self._count("plan_hits")
+            return entry.plan
+        with self._model_lock:
+            if entry.plan is None:
+                self.describe(key)
+                plan = np.asarray(self.model.plan(self._frames(entry)), dtype=np.float64)
+                entry.plan = plan.reshape(-1, 3)
+                self._count("plan_calls")
+            else:
+                self._count("plan_hits")
+        return entry.plan
+
+    def imagine(self, key: int, actions: np.ndarray) -> list[np.ndarray]:
+        """Imagined future frames of frame `key` along `actions` (k, 3); cached per frame and actions."""
+        entry = self._entry(key)
+        actions = np.ascontiguousarray(actions, dtype=np.float64).reshape(-1, 3)
+        action_key = actions.tobytes()
+        cached = entry.imagined.get(action_key)
+        if cached is not None:
+            self._count("imagine_hits")
+            return cached
+        with self._model_lock:
+            cached = entry.imagined.get(action_key)
+            if cached is None:
+                cached = list(self.model.imagine(self._frames(entry), actions))
+                entry.imagined[action_key] = cached
+                self._count("imagine_calls")
+            else:
+                self._count("imagine_hits")
+        return cached
+
+    def answer(self, question: str, key: int | None = None) -> str:
+        """Answer a question about frame `key` (default: the newest frame); UserError before any frame."""
+        with self._state:
+            if key is None:
+                if not self._entries:
+                    raise UserError("no camera frame received yet; cannot answer a question about the scene")
+                key = next(reversed(self._entries))
+        entry = self._entry(key)
+        with self._model_lock:
+            text = self.model.answer(self._frames(entry), question)
+            self._count("answer_calls")
+        return text
+
+    def window(self, key: int) -> list[Frame]:
+        """The frames the model sees for frame `key`, oldest first (ego motion resolved)."""
+        return self._frames(self._entry(key))
+
+    def sampling_defaults(self) -> dict[str, Any]:
+        """The model's current per-modality sampling settings (SamplingConfig fields)."""
+        return asdict(self.model.config.sampling)
+
+    def set_sampling(self, changes: dict[str, Any]) -> None:
+        """Change the shared model's sampling settings (e.g. describe_temperature); applies to later calls."""
+        if not changes:
+            return
+        with self._model_lock:
+            config = self.model.config
+            self.model.config = config.with_changes(sampling=replace(config.sampling, **changes))
+
+    def snapshot(self) -> dict[str, int]:
+        """A copy of the sharing counters."""
+        with self._state:
+            return {f.name: getattr(self.stats, f.name) for f in fields(self.stats)}
+
+    # --- history ---------------------------------------------------------------------------------
+
+    def _count(self, name: str) -> None:
+        with self._state:
+            setattr(self.stats, name, getattr(self.stats, name) + 1)
+
+    def _entry(self, key: int) -> _Entry:
+        with self._state:
+            entry = self._entries.get(key)
+        if entry is None:
+            raise KeyError(f"frame {key} is no longer in the session (older than the last {MAX_ENTRIES} frames)")
+        return entry
+
+    def _frames(self, entry: _Entry) -> list[Frame]:
+        """The model input ending at `entry`: history frames at least ~history_period apart, going back from
+        it (history_frames in all, it included), oldest first."""
+        min_gap = self.config.history_period * KEYFRAME_TOLERANCE * NS_PER_S
+        with self._state:
+            window = [entry]
+            for e in reversed(self._history):
+                if len(window) >= self.history_frames:
+                    break
+                if window[-1].stamp_ns - e.stamp_ns >= max(min_gap, 1):
+                    window.append(e)
+            window.reverse()
+            frames = []
+            previous = None
+            for e in window:
+                if e.frame is None:
+                    self._resolve(e, previous)
+                frames.append(e.frame)
+                previous = e
+            return frames
+
+    def _resolve(self, entry: _Entry, previous: _Entry | None) -> None:
+        """Build entry.frame with the ego motion since `previous` (odometry, else previous plan, else None)."""
+        motion, source = None, "none"
+        if previous is not None:
+            motion = self._odom_motion(previous.stamp_ns, entry.stamp_ns)
+            if motion is not None:
+                source = "odom"
+            elif previous.plan is not None and len(previous.plan):
+                # Executed plan: the first waypoint, scaled to the actual time between the frames.
+                scale = (entry.stamp_ns - previous.stamp_ns) / (self.plan_dt_s * NS_PER_S)
+                motion, source = previous.plan[0] * scale, "plan"
+        entry.frame = Frame(image=entry.image, stamp_ns=entry.stamp_ns, ego_motion=motion)
+        setattr(self.stats, f"motion_{source}", getattr(self.stats, f"motion_{source}") + 1)
+
+    def _odom_motion(self, t0: int, t1: int) -> np.ndarray | None:
+        """Odometry motion between two stamps; waits briefly for odometry at t1 when it is flowing."""
+        latest = self._odom.latest_stamp
+        if latest is not None and latest < t1 and time.monotonic() - self._odom.last_arrival < ODOM_ACTIVE_S:
+            deadline = time.monotonic() + ODOM_WAIT_S
+            while (self._odom.latest_stamp or 0) < t1 and time.monotonic() < deadline:
+                self._state.wait(deadline - time.monotonic())
+        p0, p1 = self._odom.pose_at(t0), self._odom.pose_at(t1)
+        if p0 is None or p1 is None:
+            return None
+        return relative_motion(p0, p1)
+
