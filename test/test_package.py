@@ -1,8 +1,9 @@
 """The repo is an ament_python package: `colcon build` installs what `ros2 run doe_ros <exe>` needs.
 
 Builds a copy of the package files in a temporary workspace with the environment's colcon (never writing
-build/ install/ log/ into the repo), then checks the ament index marker, share/doe_ros/package.xml, and
-that every console script named in setup.py is an executable in lib/doe_ros/ that runs from the install.
+build/ install/ log/ into the repo), then checks the ament index marker, share/doe_ros/package.xml, that
+every console script named in setup.py is an executable in lib/doe_ros/ that runs from the install, and
+that the installed `lib/doe_ros/planner` publishes /doe/plan for a bag replayed into it.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import ast
 import configparser
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -93,3 +95,43 @@ def test_installed_executable_runs_from_the_install(built, tmp_path):
     module_file, prefix = proc.stdout.strip().splitlines()[-2:]
     assert Path(module_file).is_relative_to(built), module_file  # the installed copy, not the repo
     assert Path(prefix) == built / PACKAGE
+
+
+def test_colcon_built_planner_publishes_plans_for_a_replayed_bag(built, ros, wait_for, tmp_path):
+    """`lib/doe_ros/planner --ros-args -p model_path:=...` from the install answers a replayed episode."""
+    from nav_msgs.msg import Path as PathMsg
+
+    from doe_ros.data.bag import read_episode, write_episode
+    from doe_ros.data.schema import from_world
+    from doe_ros.model.config import DoeConfig
+    from doe_ros.model.world_model import DoeWorldModel
+    from doe_ros.ros.bag_play import BagPlayer
+    from doe_ros.ros.camera_node import OUTPUT_QOS
+    from doe_ros.world.episode import generate_episode
+
+    model = DoeWorldModel.random_init(DoeConfig.tiny(), seed=0).save_pretrained(tmp_path / "tiny")
+    bag = write_episode(from_world(generate_episode("highway", 11, {"frames": 4})), tmp_path / "episode")
+    image_stamps = {s.stamp_ns for s in read_episode(bag).samples}
+
+    listener = ros.node("plan_listener")
+    plans: list = []
+    listener.create_subscription(PathMsg, "/doe/plan", plans.append, OUTPUT_QOS)
+    exe = built / PACKAGE / "lib" / PACKAGE / "planner"
+    env = {k: v for k, v in os.environ.items() if k not in ("AMENT_PREFIX_PATH", "PYTHONPATH")}
+    planner = subprocess.Popen(["sh", "-c", f'. "{built}/setup.sh" && exec "{exe}" --ros-args -p model_path:={model}'],
+                               cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert wait_for(lambda: listener.count_publishers("/doe/plan") > 0 or planner.poll() is not None, 120)
+        assert planner.poll() is None, planner.communicate()[0]
+        player = BagPlayer(bag, listener).prepare()
+        # the planner's camera subscription must see our publisher before the first frame goes out
+        assert wait_for(lambda: listener.count_subscribers("/camera/front/image_raw") > 0, 60)
+        player.play(timeout=60)
+        assert wait_for(lambda: len(plans) >= 1, 120), "no /doe/plan from the colcon-built planner"
+    finally:
+        planner.send_signal(signal.SIGINT)
+        out = planner.communicate(timeout=60)[0]
+    assert planner.returncode == 0, out
+    for path in plans:
+        stamp = path.header.stamp.sec * 1_000_000_000 + path.header.stamp.nanosec
+        assert stamp in image_stamps and path.header.frame_id == "base_link" and len(path.poses) == 6

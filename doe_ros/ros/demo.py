@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
+import shutil
 import threading
 import time
 from collections.abc import Callable
@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from doe_ros.errors import UserError
+from doe_ros.resources import share_dirs
 
 CAMERA_TOPIC = "/camera/front/image_raw"
 ODOM_TOPIC = "/odom"
@@ -33,18 +34,14 @@ RESENDS = 3
 RECORDER_READY_S = 15.0
 SUMMARY_COLUMNS = 4  # frames shown in the summary picture
 UNTRAINED_SEED = 0
-
-
-def repo_root() -> Path:
-    """The source checkout (or site-packages parent) this module lives in."""
-    return Path(__file__).resolve().parents[2]
+UNTRAINED_FRAMES = 8  # default --frames with the untrained fallback model (~10-20 s a frame on a CPU)
 
 
 def bundled_bags() -> list[Path]:
-    """Bundled bags (rosbag2 folders) in the checkout's bags/, then in share/doe_ros/bags of the install."""
+    """Bundled bags (rosbag2 folders): the checkout's bags/, else share/doe_ros/bags of the install."""
     found: list[Path] = []
-    for folder in (repo_root() / "bags", Path(sys.prefix) / "share" / "doe_ros" / "bags"):
-        found += sorted(p for p in folder.glob("*") if (p / "metadata.yaml").is_file())
+    for base in share_dirs():
+        found += sorted(p for p in (base / "bags").glob("*") if (p / "metadata.yaml").is_file())
     return found
 
 
@@ -54,8 +51,8 @@ def resolve_bag(arg: str | None) -> Path:
         return Path(arg)
     bags = bundled_bags()
     if not bags:
-        raise UserError(f"no bundled bag found (looked for bag folders in {repo_root() / 'bags'} and "
-                        f"{Path(sys.prefix) / 'share/doe_ros/bags'}); pass --bag BAG")
+        looked = ", ".join(str(base / "bags") for base in share_dirs()) or "no share folder found"
+        raise UserError(f"no bundled bag found (looked in {looked}); pass --bag BAG")
     return bags[0]
 
 
@@ -179,7 +176,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="play in real time x RATE (frames are dropped when the model is slower); "
                              "0 (default) = lockstep, every frame answered")
     parser.add_argument("--horizon", type=int, default=2, help="imagined frames per camera frame (default 2)")
-    parser.add_argument("--frames", type=int, default=0, help="replay only the first N camera frames (0 = all)")
+    parser.add_argument("--frames", type=int, default=0,
+                        help=f"replay only the first N camera frames (0 = all; {UNTRAINED_FRAMES} with the untrained fallback)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -190,8 +188,12 @@ def run(args: argparse.Namespace) -> int:
     bag = resolve_bag(args.bag)
     summarize(bag)  # one clear error for a bad bag before anything starts
     out = Path(args.out)
-    if (out / "outputs").exists():
-        raise UserError(f"{out / 'outputs'} exists already; pass another --out or remove it")
+    previous = out / "outputs"
+    if previous.exists():
+        if not (previous / "metadata.yaml").is_file():
+            raise UserError(f"{previous} exists and is not a bag of an earlier demo; pass another --out")
+        print(f"doe-ros demo: replacing the outputs of an earlier run in {previous}", flush=True)
+        shutil.rmtree(previous)
     if args.rate < 0:
         raise UserError(f"--rate {args.rate} is negative; expected 0 (lockstep) or a speed factor > 0")
     if args.frames < 0 or not 1 <= args.horizon <= 12:
@@ -201,6 +203,9 @@ def run(args: argparse.Namespace) -> int:
         print("doe-ros demo: NOTE: the built-in model is not installed; this runs an UNTRAINED random-init "
               f"model ({model}): descriptions, plans and imagined frames are noise. Pass --model CHECKPOINT.",
               flush=True)
+        if args.frames == 0:  # an untrained model writes the longest texts: keep the default run short
+            args.frames = UNTRAINED_FRAMES
+            print(f"doe-ros demo: replaying the first {UNTRAINED_FRAMES} frames (--frames N to change)", flush=True)
     out.mkdir(parents=True, exist_ok=True)
     prepare_ros_environment()
     return _run_ros(bag, model, out, args)

@@ -64,11 +64,10 @@ class SessionConfig:
 
 
 def builtin_model_candidates() -> list[Path]:
-    """Where the built-in model is looked for: the installed share folder, then the repository."""
-    import sys
+    """Where the built-in model is looked for: the checkout's models/, then the install's share folder."""
+    from doe_ros.resources import share_dirs
 
-    repo = Path(__file__).resolve().parents[2]
-    return [Path(sys.prefix) / "share" / "doe_ros" / "models" / "doe_builtin", repo / "models" / "doe_builtin"]
+    return [base / "models" / "doe_builtin" for base in share_dirs()]
 
 
 def resolve_model_path(model_path: str, builtin: list[Path] | None = None) -> Path:
