@@ -1,7 +1,8 @@
 """Benchmark the world-model decoder: `.venv/bin/python bench/bench_model.py --json out.json`.
 
 Prints ms per decoded token (our KV-cache step vs transformers' Chameleon generate on identical weights),
-prefill tokens/s and decode latency vs context length; writes the numbers as JSON.
+prefill tokens/s, decode latency vs context length, and the task latencies of the built-in architecture
+(plan / imagine on a streamed camera vs history length); writes the numbers as JSON.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import sys
 from pathlib import Path
 
 from doe_ros.model.bench import BenchConfig, run
+from doe_ros.model.bench_tasks import TaskBenchConfig, run_tasks
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,13 +31,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=d.repeats)
     p.add_argument("--no-hf", action="store_true", help="skip the transformers comparison")
     p.add_argument("--compile", action="store_true", help="also time a torch.compile'd step")
+    p.add_argument("--no-tasks", action="store_true", help="skip the plan/imagine task latencies")
+    p.add_argument("--text-tokens", type=int, default=TaskBenchConfig.text_tokens,
+                   help="generated tokens per text in the task latencies")
     a = p.parse_args(argv)
     bench = BenchConfig(
         prompt_tokens=a.prompt_tokens, new_tokens=a.new_tokens, prefill_tokens=a.prefill_tokens,
         contexts=tuple(a.contexts), repeats=a.repeats, device=a.device, dtype=a.dtype, threads=a.threads or None,
         compare_hf=not a.no_hf, compile=a.compile,
     )
-    report = run(bench, log=lambda line: print(line, file=sys.stderr))
+    log = lambda line: print(line, file=sys.stderr)  # noqa: E731
+    report = run(bench, log=log)
+    if not a.no_tasks:
+        report["tasks"] = run_tasks(TaskBenchConfig(text_tokens=a.text_tokens, threads=a.threads or None), log=log)
     text = json.dumps(report, indent=2)
     print(text)
     if a.json:

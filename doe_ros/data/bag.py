@@ -17,9 +17,10 @@ import cv2
 import numpy as np
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag2 import CompressionFormat, CompressionMode, Reader, StoragePlugin, Writer
-from rosbags.rosbag2.errors import ReaderError, WriterError
+from rosbags.rosbag2.errors import WriterError
 from rosbags.typesys import Stores, get_typestore
 
+from doe_ros.data.bagio import open_bag
 from doe_ros.data.schema import (
     FRAME_PERIOD_NS,
     PLAN_STEPS,
@@ -55,7 +56,6 @@ FRAME_BASE = "base_link"
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 COMPRESSED_TYPE = "sensor_msgs/msg/CompressedImage"
-EXPECTED_BAG = "a rosbag2 folder with metadata.yaml (MCAP or sqlite3), or a .mcap/.db3 file"
 # Odometry further than this from an image stamp is not used for its pose (a gap in the recording).
 ODOM_MAX_GAP_NS = FRAME_PERIOD_NS
 # Ground-truth messages of other recorders may be stamped a little off the image stamp.
@@ -260,21 +260,6 @@ def write_episode(episode: EpisodeData, path: str | Path, compress: bool = True)
 # ----------------------------------------------------------------------------------------- reading
 
 
-def _open_reader(path: Path) -> Reader:
-    if not path.exists():
-        raise UserError(f"bag {str(path)!r} does not exist; expected {EXPECTED_BAG}")
-    if path.is_dir() and not (path / "metadata.yaml").is_file():
-        raise UserError(f"{str(path)!r} is not a rosbag2 bag: it has no metadata.yaml; expected {EXPECTED_BAG}")
-    if path.is_file() and path.suffix not in (".mcap", ".db3"):
-        raise UserError(f"{str(path)!r} is not a bag file (suffix {path.suffix!r}); expected {EXPECTED_BAG}")
-    try:
-        reader = Reader(path)
-        reader.open()
-    except (ReaderError, OSError, KeyError, ValueError) as err:
-        raise UserError(f"cannot read bag {str(path)!r}: {err}; expected {EXPECTED_BAG}") from None
-    return reader
-
-
 def decode_image(msg, msgtype: str, where: str) -> np.ndarray:
     """A sensor_msgs Image or CompressedImage -> (H, W, 3) uint8 RGB; UserError naming `where` otherwise."""
     if msgtype == COMPRESSED_TYPE:
@@ -365,13 +350,8 @@ def _camera_topic(reader: Reader, path: Path, camera_topic: str | None) -> str:
 def read_episode(bag: str | Path, camera_topic: str | None = None) -> EpisodeData:
     """Read a bag into `EpisodeData`: one sample per camera message; gt/odometry topics optional."""
     path = Path(bag)
-    reader = _open_reader(path)
-    try:
+    with open_bag(path) as reader:
         return _read(reader, path, camera_topic)
-    except ReaderError as err:
-        raise UserError(f"cannot read bag {str(path)!r}: {err}; expected {EXPECTED_BAG}") from None
-    finally:
-        reader.close()
 
 
 def _read(reader: Reader, path: Path, camera_topic: str | None) -> EpisodeData:
@@ -516,9 +496,5 @@ def _qa_from(item: dict) -> QA:
 
 def topic_counts(bag: str | Path) -> dict[str, int]:
     """Messages per topic of a bag (from its index), for reports and tests."""
-    path = Path(bag)
-    reader = _open_reader(path)
-    try:
+    with open_bag(bag) as reader:
         return {name: int(info.msgcount) for name, info in sorted(reader.topics.items())}
-    finally:
-        reader.close()

@@ -174,7 +174,7 @@ def run_nodes(cfg: ReplayConfig, model: Path, camera: str, camera_type: str, out
     from doe_ros.ros.bag_play import BagPlayer, PlayOptions
     from doe_ros.ros.bag_record import BagRecorder
     from doe_ros.ros.bringup import create_nodes, executor_threads
-    from doe_ros.ros.demo import LockstepReplay
+    from doe_ros.ros.demo import LockstepReplay, frames_handled, node_idle
     from doe_ros.ros.env import RosProcess
 
     image_topic = camera[: -len(COMPRESSED_SUFFIX)] if camera_type.endswith("CompressedImage") else camera
@@ -195,11 +195,11 @@ def run_nodes(cfg: ReplayConfig, model: Path, camera: str, camera_type: str, out
                 player = BagPlayer(cfg.bag, proc.node, PlayOptions(rate=cfg.rate, topics=played, match_all=True,
                                                                   match_timeout_s=MATCH_S))
                 player.play()
-                _wait(lambda: all(_idle(n) for n in nodes), cfg.frame_timeout_s)
+                _wait(lambda: all(node_idle(n) for n in nodes), cfg.frame_timeout_s)
             else:
                 replay = LockstepReplay(proc.node, Path(cfg.bag), camera_topic=camera)
                 replay.wait_for_subscribers(len(nodes), timeout=MATCH_S)
-                replay.play(lambda n: all(_handled(node) >= n for node in nodes), timeout=cfg.frame_timeout_s)
+                replay.play(lambda n: all(frames_handled(node) >= n for node in nodes), timeout=cfg.frame_timeout_s)
             counters = {n.get_name(): n.counters.snapshot() for n in nodes}
             planner, perception, predictor = (counters.get(k, {}) for k in ("planner", "perception", "predictor"))
             expected = {TOPICS["plan"]: planner.get("processed", 0), TOPICS["markers"]: planner.get("processed", 0),
@@ -215,16 +215,6 @@ def run_nodes(cfg: ReplayConfig, model: Path, camera: str, camera_type: str, out
                 proc.executor.remove_node(node)
                 node.destroy_node()
     return {"nodes": counters, "recorded": counts}
-
-
-def _handled(node) -> int:
-    c = node.counters.snapshot()
-    return c["processed"] + c["skipped"] + c["rejected"] + c["errors"]
-
-
-def _idle(node) -> bool:
-    c = node.counters.snapshot()
-    return c["received"] == c["dropped"] + _handled(node)
 
 
 def _wait(predicate, timeout: float) -> bool:

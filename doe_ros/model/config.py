@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from doe_ros.errors import UserError
+from doe_ros.errors import check_known, from_known
 from doe_ros.model.action import ActionConfig
 from doe_ros.model.transformer import TransformerConfig
 from doe_ros.model.vocab import VocabLayout, compact_layout
@@ -17,15 +17,6 @@ from doe_ros.model.vq import VQConfig
 
 PLAN_ENCODINGS = ("per_step", "cumulative")
 LAYOUTS = ("compact", "chameleon")
-
-
-def _from_known(cls, d: dict[str, Any], what: str):
-    """Build a flat dataclass from a dict; unknown keys are a UserError naming `what`."""
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise UserError(f"{what}: unknown key(s) {unknown}; expected a subset of {sorted(known)}")
-    return cls(**d)
 
 
 @dataclass(frozen=True)
@@ -45,7 +36,7 @@ class Prompts:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Prompts:
         """Inverse of `to_dict`."""
-        return _from_known(cls, d, "prompts")
+        return from_known(cls, d, "prompts")
 
 
 @dataclass(frozen=True)
@@ -73,7 +64,7 @@ class SamplingConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SamplingConfig:
         """Inverse of `to_dict`."""
-        return _from_known(cls, d, "sampling")
+        return from_known(cls, d, "sampling")
 
 
 @dataclass(frozen=True)
@@ -138,10 +129,7 @@ class DoeConfig:
     def from_dict(cls, d: dict[str, Any]) -> DoeConfig:
         """Inverse of `to_dict`; unknown keys are a UserError."""
         d = dict(d)
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise UserError(f"doe config: unknown key(s) {unknown}; expected a subset of {sorted(known)}")
+        check_known(cls, d, "doe config")
         nested = {"layout": VocabLayout, "vq": VQConfig, "transformer": TransformerConfig,
                   "action": ActionConfig, "prompts": Prompts, "sampling": SamplingConfig}
         for key, kind in nested.items():

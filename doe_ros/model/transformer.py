@@ -8,14 +8,14 @@ Doe-1 checkpoints load by name (see checkpoint.py).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from doe_ros.errors import UserError
+from doe_ros.errors import UserError, from_known
 from doe_ros.model.kv_cache import KVCache
 
 QK_NORM_EPS = 1e-5  # hard-wired in Chameleon's qk LayerNorm, independent of rms_norm_eps
@@ -72,11 +72,7 @@ class TransformerConfig:
     @classmethod
     def from_dict(cls, d: dict) -> TransformerConfig:
         """Inverse of to_dict; missing keys take defaults, unknown keys are a UserError."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise UserError(f"transformer config: unknown key(s) {unknown}; expected a subset of {sorted(known)}")
-        return cls(**d)
+        return from_known(cls, d, "transformer config")
 
     @classmethod
     def from_hf_config(cls, d: dict, qk_norm_shape: str = "heads") -> TransformerConfig:

@@ -134,10 +134,10 @@ def builtin_corpus() -> list[str]:
             f"A {c} {o} is in the {lane} lane, {d} m ahead, moving at {v} m/s.",
             f"There is a {o} at ({d}, {-d / 10:.2f}) that may affect the ego vehicle.",
             f"What should the ego vehicle do? It should {a}.",
-            f"If the ego vehicle follows the trajectory, it will be safe. The road ahead is clear.",
+            "If the ego vehicle follows the trajectory, it will be safe. The road ahead is clear.",
             f"Is there a collision risk with the {o} in front? No, the distance is {d} meters.",
             f"The ego car should {a} because the {o} ahead is slowing down.",
-            f"The traffic is light, the weather is clear and the lane markings are visible.",
+            "The traffic is light, the weather is clear and the lane markings are visible.",
         ]
     return out
 

@@ -16,8 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from doe_ros.data.bagio import open_bag
 from doe_ros.errors import UserError
-from doe_ros.ros.bagfile import BagMessage, open_bag, select_connections
+from doe_ros.ros.argtypes import float_type
+from doe_ros.ros.bagfile import BagMessage, select_connections
 
 if TYPE_CHECKING:
     from rclpy.node import Node
@@ -260,26 +262,8 @@ class BagPlayer:
 
 # --- command line ------------------------------------------------------------------------------------
 
-def positive_float(text: str) -> float:
-    """argparse type: a float > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{text} is not > 0")
-    return value
-
-
-def non_negative_float(text: str) -> float:
-    """argparse type: a float >= 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text} is negative")
-    return value
+positive_float = float_type()                   # argparse type: a float > 0
+non_negative_float = float_type(zero_ok=True)   # argparse type: a float >= 0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from doe_ros.errors import UserError
+from doe_ros.ros.argtypes import float_type
 
 if TYPE_CHECKING:
     from rclpy.node import Node
@@ -242,15 +243,7 @@ class BagRecorder:
 
 # --- command line ------------------------------------------------------------------------------------
 
-def seconds(text: str) -> float:
-    """argparse type: a number of seconds > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"{text} is not > 0")
-    return value
+seconds = float_type("a number of seconds")  # argparse type: a number of seconds > 0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,25 +1,20 @@
-"""Open and inspect rosbag2 bags (MCAP or sqlite3) with rosbags, with one clear error per bad input.
+"""Inspect rosbag2 bags (MCAP or sqlite3) with rosbags: summaries, topic selection, raw messages.
 
-No rclpy here: play, info and the data layer's readers can all share it. Every problem a user can cause
-(missing path, a folder that is not a bag, a truncated file, an unsupported storage) is a `UserError`
-naming the bag and what was expected.
+No rclpy here, so play, info, the demo and eval's replay can all share it. Opening and validating a bag
+(one clear `UserError` per bad input) lives in `doe_ros.data.bagio.open_bag`, shared with the data layer.
 """
 
 from __future__ import annotations
 
 from collections.abc import Collection, Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 from rosbags.interfaces import Connection, ConnectionExtRosbag2, Qos, QosHistory
 from rosbags.rosbag2 import Reader
-from rosbags.rosbag2.errors import ReaderError
 
+from doe_ros.data.bagio import open_bag
 from doe_ros.errors import UserError
-
-EXPECTED = "a rosbag2 folder with metadata.yaml (MCAP or sqlite3), or a .mcap/.db3 file"
-
 
 @dataclass(frozen=True)
 class TopicSummary:
@@ -70,42 +65,6 @@ def describe_qos(qos: Qos) -> str:
     if qos.history == QosHistory.KEEP_LAST:
         history += f"({qos.depth})"
     return f"{qos.reliability.name.lower()}, {qos.durability.name.lower()}, {history}"
-
-
-def _check_path(path: Path) -> None:
-    if not path.exists():
-        raise UserError(f"bag {str(path)!r} does not exist; expected {EXPECTED}")
-    if path.is_dir() and not (path / "metadata.yaml").is_file():
-        raise UserError(f"{str(path)!r} is not a rosbag2 bag: it has no metadata.yaml; expected {EXPECTED}")
-    if path.is_file() and path.suffix not in (".mcap", ".db3"):
-        raise UserError(f"{str(path)!r} is not a bag file: unknown suffix {path.suffix!r}; expected {EXPECTED}")
-
-
-def _reader_error(path: Path, err: Exception) -> UserError:
-    text = str(err).replace("; please report issue", "").rstrip(".")
-    if text.startswith("Storage plugin"):
-        return UserError(f"cannot read bag {str(path)!r}: {text}; expected storage 'mcap' or 'sqlite3'")
-    if "magic" in text.lower():
-        text += " (truncated, still being written, or not an MCAP file)"
-    return UserError(f"cannot read bag {str(path)!r}: {text}; expected {EXPECTED}")
-
-
-@contextmanager
-def open_bag(path: str | Path) -> Iterator[Reader]:
-    """An open rosbags Reader for `path`; bad input raises UserError (also while reading messages)."""
-    path = Path(path)
-    _check_path(path)
-    try:
-        reader = Reader(path)
-        reader.open()
-    except (ReaderError, FileNotFoundError, PermissionError, OSError, KeyError) as err:
-        raise _reader_error(path, err) from None
-    try:
-        yield reader
-    except ReaderError as err:
-        raise _reader_error(path, err) from None
-    finally:
-        reader.close()
 
 
 def storage_of(reader: Reader) -> str:

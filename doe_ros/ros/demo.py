@@ -301,7 +301,7 @@ def _run_ros(bag: Path, model: Path, out: Path, args: argparse.Namespace) -> int
               + (f" at x{args.rate} real time" if args.rate > 0 else " in lockstep"), flush=True)
 
         def handled(n: int) -> bool:
-            return all(_handled(node) >= n for node in nodes)
+            return all(frames_handled(node) >= n for node in nodes)
 
         def received(n: int) -> bool:
             return all(node.counters.snapshot()["received"] >= n for node in nodes)
@@ -309,7 +309,7 @@ def _run_ros(bag: Path, model: Path, out: Path, args: argparse.Namespace) -> int
         if args.rate > 0:
             BagPlayer(bag, demo, PlayOptions(rate=args.rate, topics=(CAMERA_TOPIC, ODOM_TOPIC))).play()
             deadline = time.monotonic() + FRAME_TIMEOUT_S
-            while not all(_idle(node) for node in nodes) and time.monotonic() < deadline:
+            while not all(node_idle(node) for node in nodes) and time.monotonic() < deadline:
                 replay.stop.wait(0.05)
         else:
             try:
@@ -339,16 +339,16 @@ def _run_ros(bag: Path, model: Path, out: Path, args: argparse.Namespace) -> int
         rclpy.try_shutdown(context=context)
 
 
-def _handled(node) -> int:
+def frames_handled(node) -> int:
     """Camera frames a node is done with (published, skipped, rejected or failed)."""
     c = node.counters.snapshot()
     return c["processed"] + c["skipped"] + c["rejected"] + c["errors"]
 
 
-def _idle(node) -> bool:
+def node_idle(node) -> bool:
     """Every frame the node received is handled or was dropped."""
     c = node.counters.snapshot()
-    return c["received"] == c["dropped"] + _handled(node)
+    return c["received"] == c["dropped"] + frames_handled(node)
 
 
 def _deserialize(data: bytes, msgtype: str):

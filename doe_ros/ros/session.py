@@ -42,7 +42,8 @@ SHARE_WINDOW_S = 1.0
 MAX_ENTRIES = 16  # per-frame results kept for nodes lagging behind the newest frame
 ODOM_BUFFER = 4096  # odometry samples kept (40 s at 100 Hz)
 ODOM_MAX_GAP_S = 0.25  # farthest an odometry sample may be from a frame stamp to be used for it
-ODOM_WAIT_S = 0.05  # how long a frame waits for odometry at its stamp when odometry is flowing
+ODOM_WAIT_S = 0.2  # how long a frame waits for odometry at its stamp when odometry is flowing (a loaded
+# machine can deliver the odometry of a frame tens of ms after its image)
 ODOM_ACTIVE_S = 2.0  # odometry counts as flowing when a sample arrived this recently (monotonic)
 DTYPES = {"auto": None, "float32": "float32", "bfloat16": "bfloat16", "float16": "float16"}
 

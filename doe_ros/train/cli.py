@@ -12,11 +12,11 @@ options override it. Every run saves its full config beside its outputs.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from doe_ros.errors import UserError
+from doe_ros.train.config_file import read_json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -65,12 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _read_json(path: Path | None) -> dict:
     if path is None:
         return {}
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UserError(f"config {path}: file not found") from None
-    except json.JSONDecodeError as e:
-        raise UserError(f"config {path}: not JSON ({e})") from None
+    d = read_json(path, "config")
     if not isinstance(d, dict):
         raise UserError(f"config {path}: expected a JSON object")
     return d

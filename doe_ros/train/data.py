@@ -13,7 +13,7 @@ import hashlib
 import json
 import logging
 import os
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,7 @@ import torch
 from tqdm import tqdm
 
 from doe_ros.data.shards import ShardDataset
-from doe_ros.errors import UserError
+from doe_ros.errors import UserError, from_known
 from doe_ros.model.action import ActionTokenizer
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.image import fit_image
@@ -36,15 +36,6 @@ TASKS = ("describe", "qa", "counterfactual", "plan", "imagine")
 CODES_PREFIX = "vq_codes-"
 ENCODE_BATCH = 64
 COUNTERFACTUAL_KINDS = ("counterfactual",)
-
-
-def _from_known(cls, d: dict, what: str):
-    """Build a flat dataclass from a dict; unknown keys are a UserError naming them."""
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise UserError(f"{what}: unknown key(s) {unknown}; expected a subset of {sorted(known)}")
-    return cls(**d)
 
 
 @dataclass(frozen=True)
@@ -100,10 +91,10 @@ class DataConfig:
         """Inverse of `to_dict`; unknown keys are a UserError."""
         d = dict(d)
         if "mix" in d:
-            d["mix"] = _from_known(TaskMix, d["mix"], "data.mix")
+            d["mix"] = from_known(TaskMix, d["mix"], "data.mix")
         if "frames" in d:
-            d["frames"] = _from_known(TaskFrames, d["frames"], "data.frames")
-        return _from_known(cls, d, "data")
+            d["frames"] = from_known(TaskFrames, d["frames"], "data.frames")
+        return from_known(cls, d, "data")
 
     @property
     def history(self) -> int:

@@ -16,7 +16,7 @@ import json
 import logging
 import shutil
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from doe_ros.errors import UserError
+from doe_ros.errors import UserError, check_known
 from doe_ros.model.action import freeze_rows, frozen_row_ids, frozen_rows, init_number_rows
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.sequence import IGNORE, TokenSequence, collate, doe_loss
@@ -33,6 +33,7 @@ from doe_ros.model.text import TextTokenizer
 from doe_ros.model.transformer import DoeTransformer, TransformerConfig
 from doe_ros.model.vq import VQGAN
 from doe_ros.model.world_model import DoeWorldModel
+from doe_ros.train.config_file import load_config
 from doe_ros.train.data import (TASKS, DataConfig, TokenizedDataset, cache_codes, eval_indices, make_builder,
                                 open_shards, train_text_tokenizer)
 from doe_ros.train.distributed import (BatchPlan, DistEnv, GlobalBatchSampler, all_reduce_sum, barrier,
@@ -100,23 +101,15 @@ class LMTrainConfig:
     def from_dict(cls, d: dict) -> LMTrainConfig:
         """Inverse of `to_dict`; an unknown key anywhere is a UserError naming it."""
         d = dict(d)
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise UserError(f"lm train config: unknown key(s) {unknown}; expected a subset of {sorted(known)}")
+        check_known(cls, d, "lm train config")
         if "optim" in d:
             o = dict(d["optim"])
-            bad = sorted(set(o) - {f.name for f in fields(OptimConfig)})
-            if bad:
-                raise UserError(f"lm train config: unknown key(s) {['optim.' + k for k in bad]}; expected a subset "
-                                f"of {sorted(f.name for f in fields(OptimConfig))}")
+            check_known(OptimConfig, o, "lm train config", prefix="optim.")
             d["optim"] = OptimConfig(**o)
         if "data" in d:
             d["data"] = DataConfig.from_dict(d["data"])
         if "transformer" in d:
-            bad = sorted(set(d["transformer"]) - {f.name for f in fields(TransformerConfig)})
-            if bad:
-                raise UserError(f"lm train config: unknown key(s) {['transformer.' + k for k in bad]}")
+            check_known(TransformerConfig, d["transformer"], "lm train config", prefix="transformer.")
         return cls(**d)
 
     def doe_config(self, vq: VQGAN | None = None) -> DoeConfig:
@@ -134,15 +127,7 @@ class LMTrainConfig:
 
 def load_lm_config(path: str | Path | None, **overrides) -> LMTrainConfig:
     """LMTrainConfig from a JSON file (if given) with non-None top-level overrides applied."""
-    base = LMTrainConfig()
-    if path is not None:
-        try:
-            base = LMTrainConfig.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
-        except FileNotFoundError:
-            raise UserError(f"lm train config {path}: file not found") from None
-        except json.JSONDecodeError as e:
-            raise UserError(f"lm train config {path}: not JSON ({e})") from None
-    return replace(base, **{k: v for k, v in overrides.items() if v is not None})
+    return load_config(LMTrainConfig, path, "lm train config", overrides)
 
 
 # ------------------------------------------------------------------------------------------ architecture check

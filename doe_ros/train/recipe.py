@@ -18,11 +18,11 @@ import argparse
 import json
 import logging
 import shutil
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from doe_ros.data.splits import HELDOUT_SPLIT, SCENARIOS
-from doe_ros.errors import UserError
+from doe_ros.errors import UserError, check_known
 from doe_ros.train.distributed import DistEnv, barrier, init_distributed
 from doe_ros.train.lm_train import LATEST_FILE, LMTrainConfig, train_lm
 from doe_ros.train.optim import OptimConfig
@@ -80,10 +80,7 @@ class RecipeConfig:
     def from_dict(cls, d: dict, base: RecipeConfig | None = None) -> RecipeConfig:
         """`base` (default: the `scale` preset) with the keys of `d` applied; unknown keys are a UserError."""
         d = dict(d)
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise UserError(f"recipe config: unknown key(s) {unknown}; expected a subset of {sorted(known)}")
+        check_known(cls, d, "recipe config")
         base = base or cls.preset(d.get("scale", "small"))
         if "vq" in d:
             d["vq"] = VQTrainConfig.from_dict({**base.vq.to_dict(), **d["vq"]})

@@ -19,7 +19,7 @@ import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,9 +29,10 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
-from doe_ros.errors import UserError
+from doe_ros.errors import UserError, from_known
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.vq import VQGAN, VQConfig
+from doe_ros.train.config_file import load_config
 from doe_ros.train.data import fitted_images, open_shards
 from doe_ros.train.distributed import (BatchPlan, DistEnv, GlobalBatchSampler, all_reduce_sum, init_distributed,
                                        mean_over_ranks)
@@ -93,11 +94,7 @@ class VQTrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> VQTrainConfig:
         """Inverse of `to_dict`; an unknown key is a UserError naming it."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise UserError(f"vq train config: unknown key(s) {unknown}; expected a subset of {sorted(known)}")
-        return cls(**d)
+        return from_known(cls, d, "vq train config")
 
     def doe_config(self) -> DoeConfig:
         """The model preset this tokenizer is for."""
@@ -280,12 +277,4 @@ def train_vq(data: str | Path, out: str | Path, cfg: VQTrainConfig = VQTrainConf
 
 def load_vq_config(path: str | Path | None, **overrides) -> VQTrainConfig:
     """A VQTrainConfig from a JSON file (if given) with non-None CLI overrides applied."""
-    base = VQTrainConfig()
-    if path is not None:
-        try:
-            base = VQTrainConfig.from_dict(json.loads(Path(path).read_text(encoding="utf-8")))
-        except FileNotFoundError:
-            raise UserError(f"vq train config {path}: file not found") from None
-        except json.JSONDecodeError as e:
-            raise UserError(f"vq train config {path}: not JSON ({e})") from None
-    return replace(base, **{k: v for k, v in overrides.items() if v is not None})
+    return load_config(VQTrainConfig, path, "vq train config", overrides)

@@ -15,15 +15,7 @@ from doe_ros.model.transformer import DoeTransformer
 CFG = DoeConfig.tiny()
 LAY = CFG.layout
 H, W = CFG.grid
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Single-threaded torch: on a shared 2-core box, OpenMP barriers make tiny ops ~10x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")

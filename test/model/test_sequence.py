@@ -16,15 +16,7 @@ from doe_ros.model.text import TextTokenizer
 
 CORPUS = ["A white car is 12 m ahead in the left lane.", "Keep the lane and slow down.",
           "Is it safe to turn left? Yes, the road is clear."] * 30
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Single-threaded torch: on a shared 2-core box, OpenMP barriers make tiny ops ~10x slower."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _builder(encoding: str = "per_step") -> SequenceBuilder:

@@ -10,6 +10,8 @@ import os
 import signal
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -146,6 +148,18 @@ def popen_doe_ros(*args: str) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+@contextmanager
+def doe_ros_process(*args: str) -> Iterator[subprocess.Popen]:
+    """`popen_doe_ros(*args)`, killed on leaving the block if it is still running."""
+    proc = popen_doe_ros(*args)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 # --- in-process play/record helpers ------------------------------------------------------------------
 
 
@@ -259,19 +273,14 @@ def test_cli_play_subprocess_into_recorder(ros, wait_for, tmp_path):
     recorder = BagRecorder(ros.node("recorder"), tmp_path / "out", RELIABLE_TOPICS)
     # The player only sees its own side of the match; --delay gives the recorder's side time to match
     # the player's writers (what DDS sends before that is lost even when reliable).
-    proc = popen_doe_ros("play", str(bag.path), "--rate", "4", "--wait-for-subscribers", "20", "--wait-for-all",
-                          "--delay", "1")
-    try:
+    with doe_ros_process("play", str(bag.path), "--rate", "4", "--wait-for-subscribers", "20", "--wait-for-all",
+                         "--delay", "1") as proc:
         recorder.start()
         assert recorder.wait_ready(20), f"no publisher from `doe-ros play` for {recorder.missing}"
         stdout, stderr = proc.communicate(timeout=60)
         assert proc.returncode == 0, stderr
         assert f"played {len(bag.messages)} messages" in stdout
         assert wait_for(lambda: sum(recorder.counts.values()) >= len(bag.messages), 10), recorder.counts
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     recorder.stop()
     got: dict[str, list[bytes]] = {}
     for topic, _, data in recorded(tmp_path / "out"):
@@ -288,16 +297,11 @@ def test_cli_play_loop_stops_cleanly_on_sigterm(ros, wait_for, tmp_path):
     bag = write_bag(tmp_path / "in", frames=3, period_ns=20_000_000, topics=["/doe/gt/description"])
     got: list[str] = []
     ros.node("listener").create_subscription(String, "/doe/gt/description", lambda m: got.append(m.data), 10)
-    proc = popen_doe_ros("play", str(bag.path), "--loop", "--rate", "2")
-    try:
+    with doe_ros_process("play", str(bag.path), "--loop", "--rate", "2") as proc:
         assert wait_for(lambda: len(got) > 6 or proc.poll() is not None, 30), "no loop played"  # > 2 loops
         assert proc.poll() is None, proc.communicate()
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, stderr
     assert "played" in stdout and "Traceback" not in stderr and "terminate called" not in stderr
 
@@ -309,8 +313,7 @@ def test_cli_record_subprocess_stops_cleanly_on_sigint(ros, wait_for, tmp_path):
     node = ros.node("talker")
     pub = node.create_publisher(String, "/chatter", QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL))
     out = tmp_path / "rec"
-    proc = popen_doe_ros("record", str(out), "/chatter", "--storage", "sqlite3", "--timeout", "20")
-    try:
+    with doe_ros_process("record", str(out), "/chatter", "--storage", "sqlite3", "--timeout", "20") as proc:
         assert wait_for(lambda: pub.get_subscription_count() > 0 or proc.poll() is not None, 20)
         assert proc.poll() is None, proc.communicate()
         sent = [f"hello {i}" for i in range(5)]
@@ -319,10 +322,6 @@ def test_cli_record_subprocess_stops_cleanly_on_sigint(ros, wait_for, tmp_path):
         assert pub.wait_for_all_acked(rclpy.duration.Duration(seconds=10))
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, stderr
     assert "terminate called" not in stderr
     assert "recorded 5 messages" in stdout, (stdout, stderr)

@@ -344,7 +344,14 @@ def test_demo_replays_a_bag_records_outputs_and_draws_a_summary(tmp_path, domain
     assert topics["/doe/plan"] == frames and topics["/doe/description"] == frames
     assert topics["/doe/imagined/image"] == frames
 
+    # a second run replaces the outputs of the first; a folder that is not the demo's own is refused
     again = subprocess.run([sys.executable, "-m", "doe_ros.cli", "demo", "--bag", str(tmp_path / "in.mcap"),
-                            "--model", str(model_dir), "--out", str(out)],
-                           capture_output=True, text=True, timeout=60, cwd=REPO)
-    assert again.returncode == 1 and "exists already" in again.stderr
+                            "--model", str(model_dir), "--out", str(out), "--horizon", "1", "--frames", "1"],
+                           capture_output=True, text=True, timeout=NODE_TIMEOUT, cwd=REPO, env=env)
+    assert again.returncode == 0 and "replacing the outputs of an earlier run" in again.stdout, again.stderr
+    assert {t.name: t.count for t in summarize(out / "outputs").topics}["/doe/plan"] == 1
+    (tmp_path / "other" / "outputs").mkdir(parents=True)
+    refused = subprocess.run([sys.executable, "-m", "doe_ros.cli", "demo", "--bag", str(tmp_path / "in.mcap"),
+                              "--model", str(model_dir), "--out", str(tmp_path / "other")],
+                             capture_output=True, text=True, timeout=60, cwd=REPO, env=env)
+    assert refused.returncode == 1 and "is not a bag of an earlier demo" in refused.stderr
