@@ -1,5 +1,6 @@
-"""A 30 Hz camera into the in-process bringup at the model's natural speed (short version; the 60 s one is
-bench/bench_nodes.py): frames are dropped and counted, never queued; memory stays flat after warm-up."""
+"""A 30 Hz camera for 60 s into the in-process bringup at the model's natural speed: frames are dropped
+and counted, never queued; memory stays flat after warm-up (bench/bench_nodes.py reports the same at the
+built-in size)."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from doe_ros.model.world_model import DoeWorldModel  # noqa: E402
 NS = 1_000_000_000
 RATE_HZ = 30.0
 WARMUP_S = 3.0
-MEASURE_S = 10.0
+MEASURE_S = 57.0  # + the warm-up: the issue's 60 s
 IMAGE_HW = (180, 320)
 
 
@@ -110,6 +111,8 @@ def test_30hz_camera_drops_frames_without_queueing_or_leaking(ros, wait_for, mod
         assert c["received"] >= 0.5 * len(camera.published), (node.get_name(), c, len(camera.published))  # best effort
         assert c["dropped"] > c["processed"] > before, (node.get_name(), c)  # slow model: most frames dropped
         p50, p95 = node.latency.percentiles()
+        print(f"overload {node.get_name()}: received {c['received']} processed {c['processed']} dropped "
+              f"{c['dropped']} | latency p50 {p50 * 1e3:.0f} ms p95 {p95 * 1e3:.0f} ms")
         # receipt -> publish: the inference time of one frame (plus a wait for the shared model), never a queue
         assert 0 < p50 <= p95 < 30.0
     # latest-frame slot: the last plan is for one of the newest frames, not for a stale queued one (a queue
@@ -120,4 +123,5 @@ def test_30hz_camera_drops_frames_without_queueing_or_leaking(ros, wait_for, mod
     shared = nodes[0].session.snapshot()
     assert shared["shared_frames"] > 0 and shared["describe_hits"] > 0, shared
     growth = (rss1 - rss0) / rss0
+    print(f"overload RSS {rss0 / 2**20:.0f} -> {rss1 / 2**20:.0f} MiB ({growth:+.1%}) over {MEASURE_S:.0f} s")
     assert growth < 0.05, f"RSS grew {growth:.1%} ({rss0 / 2**20:.0f} -> {rss1 / 2**20:.0f} MiB)"
