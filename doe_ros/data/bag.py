@@ -36,7 +36,7 @@ from doe_ros.data.schema import (
     rows_or_none,
 )
 from doe_ros.errors import UserError
-from doe_ros.world.geometry import wrap_angle
+from doe_ros.model.pose import quaternion_yaw, wrap_angle
 
 TOPIC_IMAGE = "/camera/front/image_raw"
 TOPIC_IMAGE_COMPRESSED = "/camera/front/image_raw/compressed"
@@ -108,10 +108,10 @@ def _pose(x: float, y: float, yaw: float, z: float = 0.0):
                                         orientation=quat)
 
 
-def _yaw_of(orientation) -> float:
+def yaw_of(orientation) -> float:
     """Yaw of a quaternion (rotation about z; roll/pitch ignored, the schema is planar)."""
     q = orientation
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+    return quaternion_yaw(q.w, q.x, q.y, q.z)
 
 
 def _vector3(x: float, y: float, z: float):
@@ -321,12 +321,18 @@ class _Odometry:
         return (None, None) if j is None else (self.poses[j].copy(), float(self.speeds[j]))
 
 
-def _by_stamp(items: dict[int, object], stamp: int):
-    if stamp in items:
-        return items[stamp]
-    keys = sorted(items)
-    j = _nearest(keys, stamp, GT_STAMP_TOLERANCE_NS)
-    return None if j is None else items[keys[j]]
+class _ByStamp:
+    """One ground-truth topic's messages by stamp: exact, else the nearest within GT_STAMP_TOLERANCE_NS."""
+
+    def __init__(self, items: dict[int, object]):
+        self.items = items
+        self.keys = sorted(items)  # once per topic, not per image
+
+    def __call__(self, stamp: int):
+        if stamp in self.items:
+            return self.items[stamp]
+        j = _nearest(self.keys, stamp, GT_STAMP_TOLERANCE_NS)
+        return None if j is None else self.items[self.keys[j]]
 
 
 def _camera_topic(reader: Reader, path: Path, camera_topic: str | None) -> str:
@@ -375,7 +381,7 @@ def _read(reader: Reader, path: Path, camera_topic: str | None) -> EpisodeData:
         elif conn.topic == TOPIC_ODOM and conn.msgtype == "nav_msgs/msg/Odometry":
             p = msg.pose.pose
             odom_stamps.append(_stamp_ns(msg.header.stamp) or log_ns)
-            odom_poses.append((p.position.x, p.position.y, _yaw_of(p.orientation)))
+            odom_poses.append((p.position.x, p.position.y, yaw_of(p.orientation)))
             odom_speeds.append(math.hypot(msg.twist.twist.linear.x, msg.twist.twist.linear.y))
         elif conn.topic == TOPIC_EPISODE and conn.msgtype == "std_msgs/msg/String":
             episode_info = _loads(msg.data, where)
@@ -407,15 +413,16 @@ def _read(reader: Reader, path: Path, camera_topic: str | None) -> EpisodeData:
         plan_steps = PLAN_STEPS
     odometry = _Odometry(odom_stamps, odom_poses, odom_speeds)
 
+    gt = {topic: _ByStamp(items) for topic, items in texts.items()}
     samples: list[Sample] = []
     previous_pose: np.ndarray | None = None
     for index, (stamp, image) in enumerate(images):
         pose, speed = odometry.at(stamp)
         motion = None if pose is None or previous_pose is None else ego_motion_between(previous_pose, pose)
         previous_pose = pose
-        plan, valid = _plan_from(_by_stamp(texts[TOPIC_PLAN], stamp), stamp, plan_steps)
-        frame = _by_stamp(texts[TOPIC_FRAME], stamp) or {}
-        qa = _by_stamp(texts[TOPIC_QA], stamp) or {}
+        plan, valid = _plan_from(gt[TOPIC_PLAN](stamp), stamp, plan_steps)
+        frame = gt[TOPIC_FRAME](stamp) or {}
+        qa = gt[TOPIC_QA](stamp) or {}
         samples.append(Sample(
             image=image,
             stamp_ns=stamp,
@@ -424,9 +431,9 @@ def _read(reader: Reader, path: Path, camera_topic: str | None) -> EpisodeData:
             ego_motion=motion,
             future_plan=plan,
             future_valid=valid,
-            agents=_agents_from(_by_stamp(texts[TOPIC_OBJECTS], stamp), frame),
-            description=str(_by_stamp(texts[TOPIC_DESCRIPTION], stamp) or ""),
-            action_text=str(_by_stamp(texts[TOPIC_ACTION], stamp) or ""),
+            agents=_agents_from(gt[TOPIC_OBJECTS](stamp), frame),
+            description=str(gt[TOPIC_DESCRIPTION](stamp) or ""),
+            action_text=str(gt[TOPIC_ACTION](stamp) or ""),
             qa=tuple(_qa_from(item) for item in qa.get("qa", [])),
             facts=dict(frame.get("facts") or {}),
             scenario=meta.scenario,
@@ -456,7 +463,7 @@ def _plan_from(path_msg, stamp: int, steps: int) -> tuple[np.ndarray, np.ndarray
         k = round((_stamp_ns(pose.header.stamp) - stamp) / FRAME_PERIOD_NS) - 1
         if 0 <= k < steps:
             p = pose.pose
-            plan[k] = (p.position.x, p.position.y, _yaw_of(p.orientation))
+            plan[k] = (p.position.x, p.position.y, yaw_of(p.orientation))
             valid[k] = True
     return plan, valid
 
@@ -476,7 +483,7 @@ def _agents_from(marker_array, frame: dict) -> tuple[Agent, ...]:
             agent_id=int(m.id),
             x=float(m.pose.position.x),
             y=float(m.pose.position.y),
-            yaw=_yaw_of(m.pose.orientation),
+            yaw=yaw_of(m.pose.orientation),
             length=float(m.scale.x),
             width=float(m.scale.y),
             height=float(m.scale.z),

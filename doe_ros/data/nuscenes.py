@@ -37,6 +37,7 @@ from doe_ros.data.schema import (
     ego_motion_between,
 )
 from doe_ros.errors import UserError
+from doe_ros.model.pose import quaternion_yaw
 
 CAMERA = "CAM_FRONT"
 # Doe-1's gen_data.py slices data_path[16:] to drop this prefix; we strip it by name instead.
@@ -87,7 +88,7 @@ def image_path(info: dict, data_root: Path) -> Path:
 
 def _yaw_from_quaternion(q) -> float:
     w, x, y, z = (float(v) for v in q)  # nuScenes stores quaternions as (w, x, y, z)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return quaternion_yaw(w, x, y, z)
 
 
 def ego_pose(info: dict) -> np.ndarray | None:

@@ -218,6 +218,11 @@ class ShardDataset:
         return self._shard(k)["images"][i]
 
     def __getitem__(self, index: int) -> Sample:
+        return self.sample(index)
+
+    def sample(self, index: int, copy_image: bool = True) -> Sample:
+        """Sample `index`; `copy_image=False` leaves its image a read-only memmap view (no pixels read until
+        used: metadata scans of a whole dataset stay cheap)."""
         k, i = self._locate(index)
         a = self._shard(k)
         if k not in self._lines:
@@ -228,7 +233,7 @@ class ShardDataset:
         speed = float(a["speeds"][i])
         pose = np.array(a["poses"][i])
         return Sample(
-            image=np.array(a["images"][i]),
+            image=np.array(a["images"][i]) if copy_image else a["images"][i],
             stamp_ns=int(a["stamps"][i]),
             ego_pose=None if np.isnan(pose).all() else pose,
             ego_speed=None if np.isnan(speed) else speed,

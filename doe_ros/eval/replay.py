@@ -236,7 +236,7 @@ def read_outputs(outputs: Path) -> dict:
     """The recorded outputs in recording order: plans, marker texts, descriptions, imagined frames."""
     from rosbags.typesys import Stores, get_typestore
 
-    from doe_ros.data.bag import decode_image
+    from doe_ros.data.bag import decode_image, yaw_of
     from doe_ros.ros.bagfile import read_messages
 
     ts = get_typestore(Stores.ROS2_JAZZY)
@@ -244,7 +244,7 @@ def read_outputs(outputs: Path) -> dict:
     for msg in read_messages(outputs):
         m = ts.deserialize_cdr(msg.data, msg.msgtype)
         if msg.topic == TOPICS["plan"]:
-            poses = [(p.pose.position.x, p.pose.position.y, _yaw(p.pose.orientation)) for p in m.poses]
+            poses = [(p.pose.position.x, p.pose.position.y, yaw_of(p.pose.orientation)) for p in m.poses]
             out["plans"].append((_ns(m.header.stamp), np.array(poses, dtype=np.float64).reshape(-1, 3)))
         elif msg.topic == TOPICS["markers"]:
             for marker in m.markers:
@@ -261,15 +261,12 @@ def _ns(stamp) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
-def _yaw(q) -> float:
-    return float(np.arctan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z)))
-
-
 # ------------------------------------------------------------------------------------------- scoring
 
 
 def score(episode, alignment, metrics: Metrics, meteor: bool) -> dict:
     """Fill `metrics` from the aligned outputs; returns per-frame details for the report."""
+    from doe_ros.data.schema import FRAME_PERIOD_NS
     from doe_ros.eval.align import match_stamp
     from doe_ros.eval.dataset import constant_velocity_baseline
     from doe_ros.eval.metrics import PlanningAccumulator, caption_scores, fact_accuracy, psnr, ssim
@@ -329,7 +326,7 @@ def score(episode, alignment, metrics: Metrics, meteor: bool) -> dict:
                         else "no description could be aligned to an input frame")
     # imagined frames
     stamps = sorted(samples)
-    step_ns = 500_000_000
+    step_ns = FRAME_PERIOD_NS  # imagined frame k is stamped +k * 0.5 s
     detail["imagined"] = {}
     for k in IMAGINE_STEPS:
         t = f"{0.5 * k:.1f}s"
@@ -438,6 +435,7 @@ def write_report(out: Path, result: dict, episode, alignment, detail: dict) -> P
 def replay(cfg: ReplayConfig) -> dict:
     """The whole replay evaluation; returns what metrics.json holds."""
     from doe_ros.data.bag import read_episode
+    from doe_ros.data.schema import FRAME_PERIOD_NS
     from doe_ros.eval.align import align
     from doe_ros.eval.report import write_json
     from doe_ros.ros.env import prepare_ros_environment
@@ -458,7 +456,7 @@ def replay(cfg: ReplayConfig) -> dict:
     seconds = time.perf_counter() - started
     recorded = read_outputs(outputs)
     alignment = align([s.stamp_ns for s in episode.samples], recorded["plans"], recorded["markers"],
-                      recorded["descriptions"], recorded["imagined"], step_ns=500_000_000, horizon=HORIZON)
+                      recorded["descriptions"], recorded["imagined"], step_ns=FRAME_PERIOD_NS, horizon=HORIZON)
     _explain_drops(alignment, run_info["nodes"], cfg.rate)
     metrics = Metrics()
     detail = score(episode, alignment, metrics, cfg.meteor)

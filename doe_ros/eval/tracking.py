@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from doe_ros.model.pose import steps_to_poses
+
 
 @dataclass(frozen=True)
 class TrackerConfig:
@@ -126,12 +128,4 @@ class PlanTracker:
 
 def constant_velocity_plan(motion: np.ndarray, steps: int) -> np.ndarray:
     """(steps, 3) cumulative poses repeating `motion` (dx, dy, dyaw) per step: the constant-velocity baseline."""
-    motion = np.asarray(motion, dtype=np.float64).reshape(3)
-    out = np.zeros((steps, 3))
-    pose = np.zeros(3)
-    for k in range(steps):
-        c, s = math.cos(pose[2]), math.sin(pose[2])
-        pose = np.array([pose[0] + c * motion[0] - s * motion[1], pose[1] + s * motion[0] + c * motion[1],
-                         pose[2] + motion[2]])
-        out[k] = pose
-    return out
+    return steps_to_poses(np.tile(np.asarray(motion, dtype=np.float64).reshape(1, 3), (steps, 1)))

@@ -24,12 +24,13 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from doe_ros.model.action import TOKENS_PER_WAYPOINT
+
 if TYPE_CHECKING:
     from doe_ros.model.kv_cache import KVCache
     from doe_ros.model.transformer import DoeTransformer
     from doe_ros.model.vocab import VocabLayout
 
-TOKENS_PER_WAYPOINT = 5  # BOA, x, y, yaw, EOA
 
 
 @dataclass(frozen=True)
@@ -235,7 +236,8 @@ def sample(scores: torch.Tensor, allowed: torch.Tensor, spec: SampleSpec,
         return int(scores.argmax())
     scores = scores / spec.temperature
     k = spec.top_k
-    if 0 < k < int(allowed.sum()):
+    # k beyond the allowed ids keeps them all (the k-th score is -inf): no per-token count of `allowed`
+    if 0 < k < scores.numel():
         kth = torch.topk(scores, k).values[-1]
         scores = scores.masked_fill(scores < kth, float("-inf"))
     # sample on the CPU so a CPU torch.Generator gives the same draw whatever device the model uses
@@ -300,7 +302,9 @@ def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, gr
             in_body = grammar.stage == 3
             if in_body and ucache is None:
                 # BOI + size tokens are in: start the unconditional branch from them, in its own cache
-                ucache = model.new_cache(max_tokens=len(grammar.since_boi) + 64, dtype=cache.dtype)
+                # sized for the whole block (rows of w codes + newline, EOI), so it never grows mid-image
+                body = grammar.h * (grammar.w + 1) + 1
+                ucache = model.new_cache(max_tokens=len(grammar.since_boi) + body, dtype=cache.dtype)
                 ulogits = feed(model, ucache, grammar.since_boi)
             elif in_body:
                 ulogits = model.step(tok, ucache)[0]

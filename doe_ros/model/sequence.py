@@ -24,7 +24,6 @@ pass, exactly what `decode.decode_plan` reads at inference.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Sequence
 
@@ -32,60 +31,16 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-if TYPE_CHECKING:  # only for hints: keeps this module importable while the tokenizers evolve
+from doe_ros.model.action import TOKENS_PER_WAYPOINT
+from doe_ros.model.pose import poses_to_steps, steps_to_poses
+
+if TYPE_CHECKING:  # only for hints
     from doe_ros.model.action import ActionTokenizer
     from doe_ros.model.config import DoeConfig
     from doe_ros.model.text import TextTokenizer
     from doe_ros.model.vocab import VocabLayout
 
-TOKENS_PER_WAYPOINT = 5  # BOA, x, y, yaw, EOA
 IGNORE = -100  # label of positions the loss skips (PyTorch's cross_entropy default ignore_index)
-
-
-# ---------------------------------------------------------------------------------------------------
-# SE(2) helpers: plans are cumulative poses; the per-step encoding stores frame-to-frame motions.
-
-
-def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
-    """Wrap angles to [-pi, pi)."""
-    return (np.asarray(a) + math.pi) % (2 * math.pi) - math.pi
-
-
-def compose(pose: np.ndarray, motion: np.ndarray) -> np.ndarray:
-    """Pose of C in A, given the pose of B in A and the motion (dx, dy, dyaw) of C in B's frame."""
-    x, y, yaw = pose
-    c, s = math.cos(yaw), math.sin(yaw)
-    dx, dy, dyaw = motion
-    return np.array([x + c * dx - s * dy, y + s * dx + c * dy, float(wrap_angle(yaw + dyaw))])
-
-
-def relative(pose_a: np.ndarray, pose_b: np.ndarray) -> np.ndarray:
-    """Motion of B expressed in A's frame (the inverse of `compose`)."""
-    c, s = math.cos(pose_a[2]), math.sin(pose_a[2])
-    ddx, ddy = pose_b[0] - pose_a[0], pose_b[1] - pose_a[1]
-    return np.array([c * ddx + s * ddy, -s * ddx + c * ddy, float(wrap_angle(pose_b[2] - pose_a[2]))])
-
-
-def poses_to_steps(poses: np.ndarray) -> np.ndarray:
-    """(p, 3) cumulative ego-frame poses -> (p, 3) motions, each in the previous waypoint's frame."""
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 3)
-    out = np.empty_like(poses)
-    prev = np.zeros(3)
-    for i, pose in enumerate(poses):
-        out[i] = relative(prev, pose)
-        prev = pose
-    return out
-
-
-def steps_to_poses(steps: np.ndarray) -> np.ndarray:
-    """(p, 3) per-step motions -> (p, 3) cumulative poses in the frame of the start."""
-    steps = np.asarray(steps, dtype=np.float64).reshape(-1, 3)
-    out = np.empty_like(steps)
-    pose = np.zeros(3)
-    for i, step in enumerate(steps):
-        pose = compose(pose, step)
-        out[i] = pose
-    return out
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -4,8 +4,9 @@ The live context is a `ContextStream`: one KV cache holding `BOS` and, per kept 
 image block and (once the next frame has arrived) its plan block with the executed first waypoint. A call
 with frames [f1..f5] after [f0..f4] trims f0 from the front of the cache, appends f4's plan block (f5's
 ego_motion, or the model's own planned waypoint when that is None) and f5's image: nothing else is
-re-encoded. Task suffixes (description, answer, plan) are fed after the tip and truncated back, imagine
-runs in a fork, so generated tokens never pollute the live context.
+re-encoded. Frames the cache holds past the call's shared prefix (an in-between camera frame) are
+truncated away, with the plan block before them. Task suffixes (description, answer, plan) are fed after
+the tip and truncated back, imagine runs in a fork, so generated tokens never pollute the live context.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ from doe_ros.model.decode import (SampleSpec, VocabMasks, decode_plan, feed, gen
 from doe_ros.model.frame import Frame
 from doe_ros.model.image import check_image, fit_image
 from doe_ros.model.kv_cache import KVCache
-from doe_ros.model.sequence import SequenceBuilder, poses_to_steps
+from doe_ros.model.pose import poses_to_steps
+from doe_ros.model.sequence import SequenceBuilder
 from doe_ros.model.text import TextTokenizer
 from doe_ros.model.transformer import DoeTransformer, apply_rope
 from doe_ros.model.vocab import chameleon_layout
@@ -349,17 +351,20 @@ class DoeWorldModel:
         st = self.stream
         want = [int(f.stamp_ns) for f in frames]
         have = st.stamps
-        keep_from = None
+        keep_from, common = None, 0
         if have and want[0] in have:
-            i = have.index(want[0])
-            tail = have[i:]
-            if len(tail) <= len(want) and want[:len(tail)] == tail:
-                keep_from = i
+            keep_from = have.index(want[0])
+            tail = have[keep_from:]
+            while common < min(len(tail), len(want)) and tail[common] == want[common]:
+                common += 1
         if keep_from is None:
             self.stream = st = ContextStream(st.cache)
             st.cache.reset()
             keep_from = 0
-        new = frames[len(st.frames) - keep_from:]
+        if keep_from + common < len(st.frames):
+            # a newer frame than `want` holds (e.g. an in-between camera frame of another node): drop it
+            self._drop_tail(keep_from + common)
+        new = frames[common:]
         if keep_from:
             self._trim(keep_from, stats)
         stats.tokens_reused = st.cache.length
@@ -403,6 +408,16 @@ class DoeWorldModel:
         st.frames.append(entry)
         stats.frames_encoded += 1
         stats.tokens_encoded += len(ids)
+
+    def _drop_tail(self, n_frames: int) -> None:
+        """Keep only the first `n_frames` frames: truncate the cache back to the end of the last kept image
+        (its plan block goes too: it was written with the dropped frame's ego motion)."""
+        st = self.stream
+        kept = st.frames[:n_frames]
+        last = kept[-1]
+        st.cache.truncate(1 + sum(f.length for f in kept) - len(last.plan_ids or []))  # 1: BOS
+        last.plan_ids = None
+        st.frames = kept
 
     def _trim(self, n_frames: int, stats: CallStats) -> None:
         """Drop the oldest frames from the front of the cache, keeping BOS just before the new first frame."""

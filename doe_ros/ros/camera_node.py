@@ -179,14 +179,18 @@ class CameraNode(Node, metaclass=ABCMeta):
         try:
             stamp_ns = self._check_stamp(time_to_ns(msg.header.stamp))
             shared = self.session.shared_frame(stamp_ns, self._last_stamp_ns)
-            rgb = convert(msg) if shared is None else None
+            # another node of the process may have converted this very frame already: decode it once
+            known = shared is None and self.session.has_frame(stamp_ns)
+            rgb = convert(msg) if shared is None and not known else None
         except ImageError as err:
             self.counters.fail("rejected", str(err))
             self._warn(self.get_logger().warning, err.kind, f"rejected camera frame: {err}")
             return
         header = msg.header
         try:
-            if shared is None:
+            if known:
+                key = stamp_ns
+            elif shared is None:
                 key = self.session.observe(rgb, stamp_ns, received)
             else:  # join the frame another node of this process works on: its results are shared
                 key = shared

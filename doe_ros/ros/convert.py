@@ -17,6 +17,8 @@ from nav_msgs.msg import Odometry, Path
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
+from doe_ros.model.pose import quaternion_yaw
+
 NS_PER_S = 1_000_000_000
 PLAN_COLOR = (0.1, 0.9, 0.3, 1.0)
 TEXT_COLOR = (1.0, 1.0, 1.0, 1.0)
@@ -42,7 +44,7 @@ def yaw_to_quaternion(yaw: float) -> Quaternion:
 
 def quaternion_to_yaw(q: Quaternion) -> float:
     """The heading (rotation about +z) of a quaternion, in radians."""
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+    return quaternion_yaw(q.w, q.x, q.y, q.z)
 
 
 def plan_to_path(plan: np.ndarray, stamp_ns: int, frame_id: str, dt_s: float) -> Path:

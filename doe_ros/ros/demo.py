@@ -273,7 +273,8 @@ def _run_ros(bag: Path, model: Path, out: Path, args: argparse.Namespace) -> int
                   f"{time.monotonic() - t0:6.1f}s elapsed | plan end {end} | {printable(text)}", flush=True)
 
         step_ns = int(round(nodes[0].session.plan_dt_s * 1e9))
-        horizon = int(args.horizon)
+        # the predictor imagines at most one frame per waypoint of the plan
+        horizon = min(int(args.horizon), int(nodes[0].session.model.config.horizon))
         group: list[np.ndarray] = []
         group_base = 0
 
@@ -317,7 +318,7 @@ def _run_ros(bag: Path, model: Path, out: Path, args: argparse.Namespace) -> int
             except KeyboardInterrupt:  # keep what came so far: the bag is closed and the picture drawn
                 print("doe-ros demo: interrupted; saving the outputs so far", flush=True)
                 code = 130
-        _wait_recorded(recorder, nodes, int(args.horizon))
+        _wait_recorded(recorder, nodes, horizon)
         counts = recorder.stop()
         recorder = None
         _print_totals(nodes, counts)

@@ -18,11 +18,13 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.validate_topic_name import validate_topic_name
 
+from doe_ros.ros.session import DTYPES as SESSION_DTYPES
+
 Value = bool | int | float | str
 Check = Callable[[Value], str | None]  # returns the reason a value is invalid, None when it is fine
 
 DEVICE_RE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
-DTYPES = ("auto", "float32", "bfloat16", "float16")
+DTYPES = tuple(SESSION_DTYPES)  # the dtypes a DriveSession loads a model in
 FRAME_ID_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_./-]*$")
 MAX_HISTORY_FRAMES = 16
 MAX_HORIZON = 12  # 6 s of 0.5 s waypoints

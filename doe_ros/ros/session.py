@@ -26,6 +26,7 @@ import numpy as np
 
 from doe_ros.errors import UserError
 from doe_ros.model.frame import Frame
+from doe_ros.model.pose import relative_pose
 
 NS_PER_S = 1_000_000_000
 # A frame counts as a new history frame when at least this fraction of history_period has passed
@@ -104,14 +105,6 @@ def load_model(path: Path, device: str, dtype: str) -> Any:
         raise UserError(message if str(path) in message else f"cannot load model checkpoint {str(path)!r}: {message}") from None
     except Exception as err:  # a corrupt checkpoint fails in json, safetensors or torch: all mean "bad folder"
         raise UserError(f"cannot load model checkpoint {str(path)!r}: {type(err).__name__}: {err}") from None
-
-
-def relative_motion(p0: tuple[float, float, float], p1: tuple[float, float, float]) -> np.ndarray:
-    """(dx, dy, dyaw) taking planar pose p0 = (x, y, yaw) to p1, in p0's ego frame."""
-    dx, dy = p1[0] - p0[0], p1[1] - p0[1]
-    c, s = math.cos(p0[2]), math.sin(p0[2])
-    dyaw = math.atan2(math.sin(p1[2] - p0[2]), math.cos(p1[2] - p0[2]))
-    return np.array([c * dx + s * dy, -s * dx + c * dy, dyaw], dtype=np.float64)
 
 
 class OdometryBuffer:
@@ -273,6 +266,11 @@ class DriveSession:
         finally:
             with self._state:
                 entry.workers -= 1
+
+    def has_frame(self, stamp_ns: int) -> bool:
+        """Whether frame `stamp_ns` is already in the session (another node of the process observed it)."""
+        with self._state:
+            return stamp_ns in self._entries
 
     def count_shared(self) -> None:
         """A node joined another node's frame (see shared_frame)."""
@@ -448,5 +446,5 @@ class DriveSession:
         p0, p1 = self._odom.pose_at(t0), self._odom.pose_at(t1)
         if p0 is None or p1 is None:
             return None
-        return relative_motion(p0, p1)
+        return relative_pose(np.asarray(p0), np.asarray(p1))
 

@@ -183,7 +183,7 @@ class FrameRecord:
 
 
 def _record(ds: ShardDataset, i: int) -> FrameRecord:
-    s = ds[i]
+    s = ds.sample(i, copy_image=False)  # the pixels come from the token codes, never read here
     plan = np.asarray(s.future_plan, dtype=np.float64).copy()
     plan[~np.asarray(s.future_valid, dtype=bool)] = np.nan
     qa = tuple((q.question, q.answer) for q in s.qa if q.kind not in COUNTERFACTUAL_KINDS)

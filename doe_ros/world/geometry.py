@@ -11,38 +11,13 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+# The SE(2) pose math lives in the model layer (numpy only); re-exported for the world's users.
+from doe_ros.model.pose import compose_pose, relative_pose, wrap_angle  # noqa: F401
+
 GRID_RESOLUTION = 0.5   # m per drivable-grid cell
 GRID_MARGIN = 5.0       # m of empty border around the road network
 STILL_STEP = 0.05       # m; a shorter step has no direction of travel
 CHECK_SUBSTEPS = 4      # interpolated checks per 0.5 s step: a car moves ~12 m per step on a highway
-
-
-def wrap_angle(a):
-    """Angle(s) wrapped to [-pi, pi)."""
-    return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def relative_pose(ref: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Pose(s) (..., 3) expressed in the frame of `ref` (3,): the ego-frame view of an odom pose."""
-    pose = np.asarray(pose, dtype=np.float64)
-    c, s = np.cos(ref[2]), np.sin(ref[2])
-    dx, dy = pose[..., 0] - ref[0], pose[..., 1] - ref[1]
-    out = np.empty_like(pose)
-    out[..., 0] = c * dx + s * dy
-    out[..., 1] = -s * dx + c * dy
-    out[..., 2] = wrap_angle(pose[..., 2] - ref[2])
-    return out
-
-
-def compose_pose(ref: np.ndarray, local: np.ndarray) -> np.ndarray:
-    """Ego-frame pose(s) `local` (..., 3) of the frame `ref` mapped back to odom."""
-    local = np.asarray(local, dtype=np.float64)
-    c, s = np.cos(ref[2]), np.sin(ref[2])
-    out = np.empty_like(local)
-    out[..., 0] = ref[0] + c * local[..., 0] - s * local[..., 1]
-    out[..., 1] = ref[1] + s * local[..., 0] + c * local[..., 1]
-    out[..., 2] = wrap_angle(ref[2] + local[..., 2])
-    return out
 
 
 def points_to_frame(ref: np.ndarray, pts: np.ndarray) -> np.ndarray:

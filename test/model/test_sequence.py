@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import torch
 
 from doe_ros.model.action import ActionTokenizer
 from doe_ros.model.config import DoeConfig
-from doe_ros.model.sequence import (IGNORE, SeqFrame, SequenceBuilder, collate, compose, doe_loss, poses_to_steps,
-                                    relative, steps_to_poses)
+from doe_ros.model.pose import poses_to_steps, steps_to_poses
+from doe_ros.model.sequence import IGNORE, SeqFrame, SequenceBuilder, collate, doe_loss
 from doe_ros.model.text import TextTokenizer
 
 CORPUS = ["A white car is 12 m ahead in the left lane.", "Keep the lane and slow down.",
@@ -50,16 +48,6 @@ def _frames(builder: SequenceBuilder, n: int = 3, seed: int = 0) -> list[SeqFram
 
 def _spans(seq, kind):
     return [s for s in seq.spans if s.kind == kind]
-
-
-def test_se2_helpers_round_trip():
-    poses = _plan(10.0, 0.1)
-    steps = poses_to_steps(poses)
-    np.testing.assert_allclose(steps, np.tile([5.0, 0.0, 0.1], (6, 1)), atol=1e-12)
-    np.testing.assert_allclose(steps_to_poses(steps), poses, atol=1e-12)
-    a, b = np.array([1.0, 2.0, 0.3]), np.array([4.0, -1.0, -2.9])
-    np.testing.assert_allclose(compose(a, relative(a, b)), b, atol=1e-12)
-    assert -math.pi <= compose(np.array([0, 0, 3.0]), np.array([0, 0, 0.5]))[2] < math.pi
 
 
 def test_plan_sequence_format(builder):

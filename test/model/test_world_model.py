@@ -153,6 +153,24 @@ def test_incremental_stream_equals_one_shot_encoding():
     assert torch.allclose(a.next_token_logits(), b.next_token_logits(), atol=1e-4)
 
 
+def test_a_replaced_newest_frame_re_encodes_only_that_frame():
+    # a camera node asks about an in-between frame, then the next keyframe: the shared history stays cached
+    frames = make_frames(5, seed=5)
+    between = Frame(frames[4].image, frames[3].stamp_ns + 100_000_000, MOTION)
+    a = DoeWorldModel.random_init(TINY, seed=0)
+    a.plan([*frames[:3], between])
+    a.plan(frames[:4])
+    assert a.last_stats.frames_encoded == 1 and a.stream.stamps == [f.stamp_ns for f in frames[:4]]
+    assert a.stream.cache.length == len(a._live_ids())
+    b = DoeWorldModel.random_init(TINY, seed=0)
+    b.describe(frames[:4])
+    assert a._live_ids() == b._live_ids()
+    assert torch.allclose(a.next_token_logits(), b.next_token_logits(), atol=1e-4)
+    a.describe(frames[:2])  # an older window: truncated back, not re-encoded
+    assert a.last_stats.frames_encoded == 0 and a.stream.stamps == [f.stamp_ns for f in frames[:2]]
+    assert a.stream.cache.length == len(a._live_ids())
+
+
 def test_stream_uses_the_training_sequence_format(model):
     frames = make_frames(3, seed=5)
     model.reset()

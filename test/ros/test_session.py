@@ -12,7 +12,8 @@ import pytest
 from doe_ros.errors import UserError
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.world_model import DoeWorldModel
-from doe_ros.ros.session import DriveSession, OdometryBuffer, SessionConfig, relative_motion, resolve_model_path
+from doe_ros.model.pose import relative_pose
+from doe_ros.ros.session import DriveSession, OdometryBuffer, SessionConfig, resolve_model_path
 
 NS = 1_000_000_000
 
@@ -156,7 +157,7 @@ def test_odometry_interpolation_and_relative_motion():
     x, y, yaw = buf.pose_at(NS // 20)
     assert (x, y, yaw) == pytest.approx((0.5, 0.0, 0.1))
     assert buf.pose_at(10 * NS) is None
-    np.testing.assert_allclose(relative_motion((1.0, 1.0, math.pi / 2), (1.0, 3.0, math.pi)), [2.0, 0.0, math.pi / 2], atol=1e-12)
+    np.testing.assert_allclose(relative_pose(np.array([1.0, 1.0, math.pi / 2]), np.array([1.0, 3.0, math.pi])), [2.0, 0.0, math.pi / 2], atol=1e-12)
 
 
 def test_a_node_joins_the_frame_another_node_works_on(session):
@@ -169,4 +170,5 @@ def test_a_node_joins_the_frame_another_node_works_on(session):
         assert session.shared_frame(400 * NS + 2 * NS, newer_than=None) == a
     assert session.shared_frame(400 * NS + 2 * NS, newer_than=None) is None
     assert session.shared_frame(a, newer_than=None) is None  # its own frame is already there
+    assert session.has_frame(a) and not session.has_frame(a + 1)  # a second node need not decode frame a again
     assert session.received_at(a) == 1.0

@@ -66,9 +66,10 @@ def test_check_trajectory_labels():
 
 
 def test_world_layer_imports_nothing_above_it():
-    allowed = ("doe_ros.world", "doe_ros.errors")
+    # below the world: errors, and the model layer's numpy-only pose math (one SE(2) implementation)
+    allowed = ("doe_ros.world", "doe_ros.errors", "doe_ros.model.pose")
     banned_roots = {"torch", "rclpy"}
-    for path in WORLD.glob("*.py"):
+    for path in [*WORLD.glob("*.py"), WORLD.parent / "model" / "pose.py"]:
         for node in ast.walk(ast.parse(path.read_text())):
             names = []
             if isinstance(node, ast.Import):
