@@ -79,10 +79,11 @@ class KVCache:
 
     def write(self, layer: int, start: int, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Store k/v (B, kv_heads, T, head_dim) at `start` and return views of everything up to them."""
-        end = start + k.shape[2]
-        self.keys[layer][:, :, start:end].copy_(k)
-        self.values[layer][:, :, start:end].copy_(v)
-        return self.keys[layer][:, :, :end], self.values[layer][:, :, :end]
+        n = k.shape[2]
+        keys, values = self.keys[layer], self.values[layer]
+        keys.narrow(2, start, n).copy_(k)
+        values.narrow(2, start, n).copy_(v)
+        return keys.narrow(2, 0, start + n), values.narrow(2, 0, start + n)
 
     def advance(self, n: int, next_position: int | None = None) -> None:
         """Commit n tokens written by every layer; positions continue at `next_position` if given."""

@@ -114,8 +114,10 @@ class RMSNorm(nn.Module):
         self.eps = eps
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # F.rms_norm is x * rsqrt(mean(x^2) + eps), the same arithmetic as HF's, in one kernel
-        return self.weight * F.rms_norm(x.float(), (x.shape[-1],), eps=self.eps).to(x.dtype)
+        # HF's arithmetic; on CPU these few ops beat F.rms_norm, whose kernel decomposes into more of them
+        h = x.float()
+        h = h * h.pow(2).mean(-1, keepdim=True).add_(self.eps).rsqrt_()
+        return self.weight * h.to(x.dtype)
 
 
 class QKNorm(nn.Module):
@@ -130,7 +132,7 @@ class QKNorm(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, T, heads, head_dim)."""
         x = F.layer_norm(x, (x.shape[-1],), None, None, eps=QK_NORM_EPS)
-        return x * self.weight + self.bias
+        return torch.addcmul(self.bias, x, self.weight)
 
 
 class Rotary(nn.Module):
@@ -145,6 +147,7 @@ class Rotary(nn.Module):
         # checkpoint load) and .to(device) need no special care
         self._cos: torch.Tensor | None = None
         self._sin: torch.Tensor | None = None
+        self._sin_signed: torch.Tensor | None = None  # see signed_sin
 
     def _build(self, size: int, device: torch.device) -> None:
         """Table in fp32 exactly as HF computes it: positions * inv_freq, then cos/sin."""
@@ -152,6 +155,7 @@ class Rotary(nn.Module):
         freqs = torch.arange(size, dtype=torch.float)[:, None] * inv_freq[None, :]
         emb = torch.cat((freqs, freqs), dim=-1)
         self._cos, self._sin = emb.cos().to(device), emb.sin().to(device)
+        self._sin_signed = signed_sin(self._sin)
         self.size = size
 
     def table(self, end: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -164,12 +168,12 @@ class Rotary(nn.Module):
         return self._cos, self._sin
 
     def forward(self, start: int, length: int, positions: torch.Tensor | None, device: torch.device):
-        """cos/sin of shape (T, head_dim) for contiguous positions, or (B, T, head_dim) for an override."""
+        """cos/signed_sin rows for contiguous positions (T, head_dim), or for an override (T or B, T, head_dim)."""
+        end = start + length if positions is None else int(positions.max()) + 1
+        self.table(end, device)
         if positions is None:
-            cos, sin = self.table(start + length, device)
-            return cos[start : start + length], sin[start : start + length]
-        cos, sin = self.table(int(positions.max()) + 1, device)
-        return cos[positions], sin[positions]
+            return self._cos[start:end], self._sin_signed[start:end]
+        return self._cos[positions], self._sin_signed[positions]
 
 
 def signed_sin(sin: torch.Tensor) -> torch.Tensor:
@@ -179,8 +183,10 @@ def signed_sin(sin: torch.Tensor) -> torch.Tensor:
 
 
 def rope_signed(x: torch.Tensor, cos: torch.Tensor, sin_signed: torch.Tensor) -> torch.Tensor:
-    """Rotate-half RoPE as 4 ops (roll instead of slice/neg/cat); bit-identical to HF's formula."""
-    return x * cos + x.roll(x.shape[-1] // 2, dims=-1) * sin_signed
+    """Rotate-half RoPE as 3 ops: x * cos + swap_halves(x) * signed_sin (HF's formula up to rounding)."""
+    *lead, d = x.shape
+    swapped = x.view(*lead, 2, d // 2).flip(-2).view(x.shape)  # a fresh tensor: safe to scale in place
+    return torch.addcmul(swapped.mul_(sin_signed), x, cos)
 
 
 def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
@@ -191,7 +197,7 @@ def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.T
 class ForwardContext(NamedTuple):
     """What every layer of one forward call shares: RoPE rows, the cache and the attention mask."""
 
-    cos: torch.Tensor
+    cos: torch.Tensor  # (T, 1, head_dim) or (B, T, 1, head_dim): broadcast over (B, T, heads, head_dim)
     sin_signed: torch.Tensor  # see signed_sin
     cache: KVCache | None
     start: int  # cache slot of the first new token
@@ -199,39 +205,54 @@ class ForwardContext(NamedTuple):
     causal: bool
 
 
-class FusedLinears:
-    """Linears on the same input sharing one input-major [in, sum(out)] weight: one matmul instead of several.
+class Fused:
+    """Parameters of several modules turned into views of shared tensors, so one op serves them all.
 
-    The member Parameters become views into the shared tensor, so names, shapes, values, state_dict,
-    load_state_dict and in-place optimizer updates are unchanged. If any member is replaced (`.to()`,
-    a new Parameter), `valid()` turns False and the module falls back to its separate linears.
+    Names, shapes, values, state_dict, load_state_dict and in-place optimizer updates are unchanged. If any
+    member is replaced (`.to()`, a new Parameter), `valid()` turns False and the caller uses the members.
     """
 
-    def __init__(self, linears: list[nn.Linear]):
-        with torch.no_grad():
-            self.weight_t = torch.cat([lin.weight for lin in linears]).t().contiguous()
-            has_bias = linears[0].bias is not None
-            self.bias = torch.cat([lin.bias for lin in linears]) if has_bias else None
-            self.sizes = [lin.out_features for lin in linears]
-            offset = 0
-            for lin, size in zip(linears, self.sizes):
-                lin.weight.data = self.weight_t[:, offset : offset + size].t()
-                if has_bias:
-                    lin.bias.data = self.bias[offset : offset + size]
-                offset += size
-        self.linears = linears
-        self._ptrs = self._current_ptrs()
-
-    def _current_ptrs(self) -> list[int]:
-        """Storage addresses of the members' weights and biases."""
-        return [t.data_ptr() for lin in self.linears for t in (lin.weight, lin.bias) if t is not None]
+    def __init__(self, modules: list[nn.Module], **tensors: torch.Tensor | None):
+        self.__dict__.update(tensors)
+        self.members = modules
+        # (parameter dict, name, address): checked every call, so no Module.__getattr__ in the loop
+        self._slots = [(m._parameters, name, p.data_ptr()) for m in modules for name, p in m._parameters.items()
+                       if p is not None]
 
     def valid(self) -> bool:
         """True while every member still is a view into the shared tensors."""
-        return self._current_ptrs() == self._ptrs
+        for params, name, ptr in self._slots:
+            p = params[name]
+            if p is None or p.data_ptr() != ptr:
+                return False
+        return True
 
-    def __call__(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return F.linear(x, self.weight_t.t(), self.bias).split(self.sizes, dim=-1)
+
+@torch.no_grad()
+def fuse_linears(linears: list[nn.Linear], out: nn.Linear) -> Fused:
+    """Linears on the same input as one input-major [in, sum(out)] weight: one matmul instead of several.
+
+    `out`, the linear that follows (o_proj, down_proj), keeps its weight; holding it here spares a module call.
+    """
+    weight_t = torch.cat([lin.weight for lin in linears]).t().contiguous()
+    bias = torch.cat([lin.bias for lin in linears]) if linears[0].bias is not None else None
+    offset = 0
+    for lin in linears:
+        lin.weight.data = weight_t[:, offset : offset + lin.out_features].t()
+        if bias is not None:
+            lin.bias.data = bias[offset : offset + lin.out_features]
+        offset += lin.out_features
+    return Fused([*linears, out], weight=weight_t.t(), bias=bias, out_weight=out.weight, out_bias=out.bias)
+
+
+@torch.no_grad()
+def fuse_qk_norms(q_norm: QKNorm, k_norm: QKNorm) -> Fused:
+    """q_norm and k_norm stacked as weight/bias (2, rows, head_dim), for q and k viewed as (B, T, 2, heads, D)."""
+    weight = torch.stack([q_norm.weight, k_norm.weight])
+    bias = torch.stack([q_norm.bias, k_norm.bias])
+    for i, norm in enumerate((q_norm, k_norm)):
+        norm.weight.data, norm.bias.data = weight[i], bias[i]
+    return Fused([q_norm, k_norm], weight=weight, bias=bias)
 
 
 class Attention(nn.Module):
@@ -248,27 +269,43 @@ class Attention(nn.Module):
         single = c.qk_norm_shape == "single"
         self.q_norm = QKNorm(1 if single else self.heads, self.head_dim)
         self.k_norm = QKNorm(1 if single else self.kv_heads, self.head_dim)
-        self.fused: FusedLinears | None = None  # set by DoeTransformer.set_decode_layout
+        # set by DoeTransformer.set_decode_layout: q/k/v as one linear, q/k norms as one (multi-head only)
+        self.fused: Fused | None = None
+        self.fused_norm: Fused | None = None
 
     def forward(self, x: torch.Tensor, ctx: ForwardContext, layer: int) -> torch.Tensor:
         """x: (B, T, hidden); returns (B, T, hidden)."""
         B, T, _ = x.shape
-        if self.fused is not None and self.fused.valid():
-            q, k, v = self.fused(x)
+        H, KV, D = self.heads, self.kv_heads, self.head_dim
+        fused, norm = self.fused, self.fused_norm
+        if fused is not None and fused.valid():
+            qkv = F.linear(x, fused.weight, fused.bias)  # slices of one output are views: no split, no copies
+            q, k, v = qkv[..., : H * D], qkv[..., H * D : (H + KV) * D], qkv[..., (H + KV) * D :]
         else:
+            fused = None
             q, k, v = self.q_proj(x), self.k_proj(x), self.v_proj(x)
-        q = self.q_norm(q.reshape(B, T, self.heads, self.head_dim)).transpose(1, 2)
-        k = self.k_norm(k.reshape(B, T, self.kv_heads, self.head_dim)).transpose(1, 2)
-        v = v.reshape(B, T, self.kv_heads, self.head_dim).transpose(1, 2)
-        q, k = rope_signed(q, ctx.cos, ctx.sin_signed), rope_signed(k, ctx.cos, ctx.sin_signed)
+        # qk-norm and RoPE in (B, T, heads, D), as the projections come out; the transposes are views
+        if fused is not None and norm is not None and norm.valid():
+            # q and k side by side as (B, T, 2, H, D): one LayerNorm, one affine and one RoPE serve both
+            qk = F.layer_norm(qkv[..., : 2 * H * D].view(B, T, 2, H, D), (D,), None, None, eps=QK_NORM_EPS)
+            qk = torch.addcmul(norm.bias, qk, norm.weight).view(B, T, 2 * H, D)
+            qk = rope_signed(qk, ctx.cos, ctx.sin_signed)
+            q, k = qk[:, :, :H], qk[:, :, H:]
+        else:
+            q = rope_signed(self.q_norm(q.view(B, T, H, D)), ctx.cos, ctx.sin_signed)
+            k = rope_signed(self.k_norm(k.view(B, T, KV, D)), ctx.cos, ctx.sin_signed)
+        k, v = k.transpose(1, 2), v.view(B, T, KV, D).transpose(1, 2)
         cache = ctx.cache
         if cache is not None:
-            k, v = cache.write(layer, ctx.start, k.to(cache.dtype), v.to(cache.dtype))
-            k, v = k.to(q.dtype), v.to(q.dtype)
+            if k.dtype != cache.dtype:
+                k, v = k.to(cache.dtype), v.to(cache.dtype)
+            k, v = cache.write(layer, ctx.start, k, v)
+            if k.dtype != q.dtype:
+                k, v = k.to(q.dtype), v.to(q.dtype)
         y = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=ctx.mask, is_causal=ctx.causal, enable_gqa=self.kv_heads != self.heads
-        )
-        return self.o_proj(y.transpose(1, 2).reshape(B, T, -1))
+            q.transpose(1, 2), k, v, attn_mask=ctx.mask, is_causal=ctx.causal, enable_gqa=KV != H
+        ).transpose(1, 2).reshape(B, T, H * D)
+        return self.o_proj(y) if fused is None else F.linear(y, fused.out_weight, fused.out_bias)
 
 
 class MLP(nn.Module):
@@ -280,14 +317,16 @@ class MLP(nn.Module):
         self.gate_proj = nn.Linear(c.hidden_size, c.intermediate_size, bias=c.mlp_bias)
         self.up_proj = nn.Linear(c.hidden_size, c.intermediate_size, bias=c.mlp_bias)
         self.down_proj = nn.Linear(c.intermediate_size, c.hidden_size, bias=c.mlp_bias)
-        self.fused: FusedLinears | None = None  # gate+up, set by DoeTransformer.set_decode_layout
+        self.fused: Fused | None = None  # gate+up, set by DoeTransformer.set_decode_layout
+        self.hidden = c.intermediate_size
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.fused is not None and self.fused.valid():
-            gate, up = self.fused(x)
-        else:
-            gate, up = self.gate_proj(x), self.up_proj(x)
-        return self.down_proj(F.silu(gate) * up)
+        fused = self.fused
+        if fused is None or not fused.valid():
+            return self.down_proj(F.silu(self.gate_proj(x)) * self.up_proj(x))
+        gate_up = F.linear(x, fused.weight, fused.bias)
+        gate, up = gate_up[..., : self.hidden], gate_up[..., self.hidden :]
+        return F.linear(F.silu(gate) * up, fused.out_weight, fused.out_bias)
 
 
 class Block(nn.Module):
@@ -369,15 +408,14 @@ class DoeTransformer(nn.Module):
         first = cache.position if cache is not None else 0
         if positions is not None:
             positions = positions.to(x.device)
-            if positions.dim() == 2:
-                positions = positions[:, None]  # (B, 1, T) broadcasts over heads
-        cos, sin = self.rotary(first, T, positions, x.device)
+        cos, sin_signed = self.rotary(first, T, positions, x.device)
         mask = None
         if start > 0 and T > 1:  # a chunk after cached tokens: query i sees keys up to start + i
             mask = torch.ones(T, start + T, dtype=torch.bool, device=x.device).tril(diagonal=start)
-        sin_signed = signed_sin(sin.to(x.dtype))
-        # with no earlier tokens a chunk is plain causal; one query after the cache sees every key
-        ctx = ForwardContext(cos.to(x.dtype), sin_signed, cache, start, mask, causal=start == 0 and T > 1)
+        # rows (.., T, 1, D) broadcast over the heads of (B, T, heads, D); one query after the cache sees
+        # every key, and with no earlier tokens a chunk is plain causal
+        cos, sin_signed = cos.to(x.dtype).unsqueeze(-2), sin_signed.to(x.dtype).unsqueeze(-2)
+        ctx = ForwardContext(cos, sin_signed, cache, start, mask, causal=start == 0 and T > 1)
         for i, layer in enumerate(self.model.layers):
             x = layer(x, ctx, i)
         if cache is not None:
@@ -407,29 +445,29 @@ class DoeTransformer(nn.Module):
 
     @torch.no_grad()
     def set_decode_layout(self, enabled: bool = True) -> DoeTransformer:
-        """Store linear weights input-major and fuse q/k/v and gate/up (same names, shapes and values).
+        """Fuse q/k/v, gate/up and the q/k norms, stored input-major (same names, shapes and values).
 
         Decoding one token is a matrix-vector product per linear, bound by how fast the weights stream
-        from memory; on CPU BLAS streams an input-major [in, out] matrix several times faster than the
-        usual [out, in] one, and one wide product beats three narrow ones. Training and DDP want the
+        from memory; on CPU BLAS streams a wide input-major [in, out] matrix several times faster than the
+        usual [out, in] one, and one wide product beats three narrow ones. For the narrow o_proj and
+        down_proj (out = hidden) [out, in] is as fast or faster, so they stay. Training and DDP want the
         default layout, so this is opt-in (load_transformer turns it on; call again after `.to()`).
         Converts one layer at a time: peak extra memory is one layer's weights.
         """
         for block in self.model.layers:
             attn, mlp = block.self_attn, block.mlp
-            attn.fused = mlp.fused = None
-            for lin in (attn.q_proj, attn.k_proj, attn.v_proj, mlp.gate_proj, mlp.up_proj):
-                lin.weight.data = lin.weight.data.contiguous()  # own storage again, out of any old fusion
-                if lin.bias is not None:
-                    lin.bias.data = lin.bias.data.clone()
+            attn.fused = attn.fused_norm = mlp.fused = None
+            for p in (p for m in (attn, mlp) for p in m.parameters()):
+                if not p.is_contiguous() or p.untyped_storage().nbytes() != p.nbytes:  # out of an old fusion
+                    p.data = p.data.clone(memory_format=torch.contiguous_format)
             if enabled:
-                attn.fused = FusedLinears([attn.q_proj, attn.k_proj, attn.v_proj])
-                mlp.fused = FusedLinears([mlp.gate_proj, mlp.up_proj])
-        others = [m for b in self.model.layers for m in (b.self_attn.o_proj, b.mlp.down_proj)]
+                attn.fused = fuse_linears([attn.q_proj, attn.k_proj, attn.v_proj], attn.o_proj)
+                if attn.heads == attn.kv_heads:
+                    attn.fused_norm = fuse_qk_norms(attn.q_norm, attn.k_norm)
+                mlp.fused = fuse_linears([mlp.gate_proj, mlp.up_proj], mlp.down_proj)
         if self.lm_head.weight is not self.model.embed_tokens.weight:  # a tied table stays row-major for lookups
-            others.append(self.lm_head)
-        for lin in others:
-            lin.weight.data = lin.weight.data.t().contiguous().t() if enabled else lin.weight.data.contiguous()
+            w = self.lm_head.weight.data
+            self.lm_head.weight.data = w.t().contiguous().t() if enabled else w.contiguous()
         return self
 
     def no_decay_parameter_names(self) -> list[str]:
