@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-from doe_ros.errors import UserError
+from doe_ros.errors import run_reporting
 
 # name -> (module implementing it, one-line help). Keep in step with DESIGN.md "The doe-ros command".
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -41,13 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return int(args._run(args) or 0)
-    except UserError as err:
-        print(f"doe-ros {args.command}: error: {err}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        return 130
+    return run_reporting(f"doe-ros {args.command}", lambda: args._run(args))
 
 
 if __name__ == "__main__":

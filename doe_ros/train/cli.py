@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from doe_ros.errors import UserError
+from doe_ros.errors import UserError, run_reporting
 from doe_ros.train.config_file import read_json
 
 
@@ -110,13 +110,7 @@ def main(argv: list[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_arguments(parser)
     args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except UserError as err:
-        print(f"doe-ros train: error: {err}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        return 130
+    return run_reporting("doe-ros train", lambda: run(args))
 
 
 if __name__ == "__main__":
