@@ -1,10 +1,11 @@
 """Benchmark the live nodes: `.venv/bin/python bench/bench_nodes.py --duration 60 --json out/bench_nodes.json`.
 
-Runs perception, planner and predictor in one process (like `bringup`, one shared model) against a
-30 Hz synthetic camera with 10 Hz odometry for `--duration` seconds after a warm-up, and reports per
-node the latency (image receipt -> publish) p50/p95, frames received/processed/dropped, the session's
-shared-work counters, and the process RSS after warm-up and at the end. Without `--model` it uses a
-random-init model of `--config` (tiny or builtin) saved to a temporary folder.
+Runs `--nodes` (default perception, planner and predictor, like `bringup`, one shared model) in one
+process against a 30 Hz camera with 10 Hz odometry for `--duration` seconds after a warm-up, and reports
+per node the latency (image receipt -> publish) p50/p95, frames received/processed/dropped, the session's
+shared-work counters, and the process RSS after warm-up and at the end. The camera repeats the frames
+of a bundled bag (`--bag`; random pixels with `--bag ''`). `--model ''` (default) is the shipped
+built-in model; `--config tiny|builtin` uses a random-init model of that preset instead.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ def rss_bytes() -> int:
 class SyntheticCamera:
     """Publishes rgb8 frames at `rate` Hz and odometry at 10 Hz from a thread, on a simulated clock."""
 
-    def __init__(self, node, rate: float, hw: tuple[int, int]):
+    def __init__(self, node, rate: float, hw: tuple[int, int], frames: list[np.ndarray] | None = None):
         from nav_msgs.msg import Odometry
         from sensor_msgs.msg import Image
 
@@ -41,7 +42,7 @@ class SyntheticCamera:
         self.image_pub = node.create_publisher(Image, "/camera/front/image_raw", CAMERA_QOS)
         self.odom_pub = node.create_publisher(Odometry, "/odom", OUTPUT_QOS)
         rng = np.random.default_rng(0)
-        self.frames = [rng.integers(0, 256, (*hw, 3), dtype=np.uint8) for _ in range(16)]
+        self.frames = frames or [rng.integers(0, 256, (*hw, 3), dtype=np.uint8) for _ in range(16)]
         self.published = 0
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
@@ -80,8 +81,19 @@ def make_model(config_name: str, folder: Path) -> Path:
     return DoeWorldModel.random_init(config, seed=0).save_pretrained(folder / config_name)
 
 
+def bag_frames(bag: Path) -> list[np.ndarray]:
+    """The RGB camera frames of a bag written by the project (doe-ros world)."""
+    from doe_ros.data.bag import read_episode
+
+    return [np.asarray(s.image) for s in read_episode(bag).samples]
+
+
+NODE_NAMES = ("perception", "planner", "predictor")
+
+
 def run(model: Path, duration: float, warmup: float, rate: float, history: int, horizon: int,
-        hw: tuple[int, int]) -> dict:
+        hw: tuple[int, int], frames: list[np.ndarray] | None = None, node_names: tuple[str, ...] = NODE_NAMES,
+        plan_reasoning: bool = True) -> dict:
     """The benchmark itself; returns the JSON report."""
     import rclpy
     from rclpy.context import Context
@@ -89,11 +101,12 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
-    from doe_ros.ros.bringup import create_nodes, executor_threads
+    from doe_ros.ros.bringup import NODE_CLASSES, create_nodes, executor_threads
 
     context = Context()
     rclpy.init(context=context)
-    executor = MultiThreadedExecutor(num_threads=executor_threads(3) + 1, context=context)
+    classes = tuple(c for name, c in zip(NODE_NAMES, NODE_CLASSES) if name in node_names)  # bringup's order
+    executor = MultiThreadedExecutor(num_threads=executor_threads(len(classes)) + 1, context=context)
     nodes = []
     harness = Node("bench_camera", context=context)
     executor.add_node(harness)
@@ -108,14 +121,14 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
     wait = threading.Event()
     try:
         t_load = time.monotonic()
-        nodes = create_nodes(context=context, parameter_overrides=[
+        nodes = create_nodes(context=context, classes=classes, parameter_overrides=[
             Parameter("model_path", value=str(model)), Parameter("history_frames", value=int(history)),
-            Parameter("horizon", value=int(horizon))])
+            Parameter("horizon", value=int(horizon)), Parameter("plan_reasoning", value=bool(plan_reasoning))])
         load_s = time.monotonic() - t_load
         for node in nodes:
             executor.add_node(node)
         spin_thread.start()
-        camera = SyntheticCamera(harness, rate, hw)
+        camera = SyntheticCamera(harness, rate, hw, frames)
         while camera.image_pub.get_subscription_count() < len(nodes):
             wait.wait(0.05)
         camera.thread.start()
@@ -136,7 +149,9 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         camera.thread.join(5)
         report = {
             "model": str(model), "model_load_s": round(load_s, 2), "duration_s": round(elapsed, 1),
-            "camera_hz": rate, "image_hw": list(hw), "history_frames": nodes[0].session.history_frames,
+            "camera_hz": rate, "image_hw": list(camera.frames[0].shape[:2]),
+            "camera_source": "bag" if frames else "random pixels", "plan_reasoning": plan_reasoning,
+            "history_frames": nodes[0].session.history_frames,
             "predictor_horizon": horizon, "published_frames": published,
             "rss_mib_after_warmup": round(rss0 / 2**20, 1), "rss_mib_end": round(rss1 / 2**20, 1),
             "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2),
@@ -167,19 +182,38 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
 def main(argv: list[str] | None = None) -> int:
     """Parse flags, run, print and optionally save the JSON report."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--model", type=Path, help="checkpoint folder (default: a random-init --config model)")
-    p.add_argument("--config", default="tiny", choices=["tiny", "builtin"], help="preset for the random-init model")
+    p.add_argument("--model", type=Path, help="checkpoint folder (default: the shipped built-in model)")
+    p.add_argument("--config", choices=["tiny", "builtin"], help="use a random-init model of this preset instead")
+    p.add_argument("--bag", default="bags/highway_000007",
+                   help="camera frames from this bag (relative: among the package's bundled files; '' = random pixels)")
+    p.add_argument("--nodes", default=",".join(NODE_NAMES), help="comma-separated nodes to run in the process")
+    p.add_argument("--plan-reasoning", choices=["true", "false"], default="true",
+                   help="the plan_reasoning parameter (false: plan straight from the image)")
     p.add_argument("--duration", type=float, default=60.0, help="measured seconds after warm-up")
     p.add_argument("--warmup", type=float, default=5.0, help="seconds after the history first filled")
     p.add_argument("--rate", type=float, default=30.0, help="camera Hz")
     p.add_argument("--history", type=int, default=5, help="history_frames parameter")
     p.add_argument("--horizon", type=int, default=2, help="predictor horizon")
-    p.add_argument("--size", type=int, nargs=2, default=[360, 640], metavar=("H", "W"), help="camera image size")
+    p.add_argument("--size", type=int, nargs=2, default=[360, 640], metavar=("H", "W"),
+                   help="camera image size of random pixels (a bag keeps its own)")
     p.add_argument("--json", type=Path, help="write the report here")
     a = p.parse_args(argv)
+    from doe_ros.resources import find_resource
+    from doe_ros.ros.session import resolve_model_path
+
+    names = tuple(n.strip() for n in a.nodes.split(",") if n.strip())
+    if not names or set(names) - set(NODE_NAMES):
+        p.error(f"--nodes {a.nodes!r}: expected a comma-separated subset of {','.join(NODE_NAMES)}")
+    frames = None
+    if a.bag:
+        bag = Path(a.bag) if Path(a.bag).exists() else find_resource(a.bag)
+        if bag is None:
+            p.error(f"--bag {a.bag!r}: no such bag here or among the bundled files")
+        frames = bag_frames(bag)
     with tempfile.TemporaryDirectory() as tmp:
-        model = a.model or make_model(a.config, Path(tmp))
-        report = run(model, a.duration, a.warmup, a.rate, a.history, a.horizon, tuple(a.size))
+        model = make_model(a.config, Path(tmp)) if a.config else (a.model or resolve_model_path(""))
+        report = run(model, a.duration, a.warmup, a.rate, a.history, a.horizon, tuple(a.size), frames, names,
+                     a.plan_reasoning == "true")
     text = json.dumps(report, indent=2)
     print(text)
     if a.json:

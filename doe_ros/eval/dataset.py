@@ -56,6 +56,7 @@ class EvalConfig:
     qa_per_sample: int = 2
     meteor: bool = True
     device: str = "cpu"
+    direct_plan: bool = False       # planning: straight from the image (the nodes' plan_reasoning:=false)
 
 
 # ------------------------------------------------------------------------------------------- models
@@ -213,7 +214,8 @@ def _work(indices: list[int]) -> list[dict]:
             steps = len(sample.future_plan)
             item = {"index": i, "cv": constant_velocity_baseline(sample, steps)}
             if model is not None:
-                item["model"] = np.asarray(model.plan(model_frames(window)), dtype=np.float64)[:steps]
+                plan = model.plan(model_frames(window), reason=not cfg.direct_plan)
+                item["model"] = np.asarray(plan, dtype=np.float64)[:steps]
         elif cfg.task == "vqa":
             item = {"index": i}
             if model is not None:
@@ -500,6 +502,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--history", type=int, default=0, help="frames per input (0 = the model's history)")
     parser.add_argument("--qa-per-sample", type=int, default=2, help="vqa: QA pairs asked per sample")
     parser.add_argument("--no-meteor", action="store_true", help="vqa: skip METEOR (saves the JVM start)")
+    parser.add_argument("--direct-plan", action="store_true",
+                        help="planning: plan straight from the image, without the description and action "
+                             "turns (the nodes' plan_reasoning:=false)")
     parser.add_argument("--device", default="cpu", help="torch device of the model")
     parser.add_argument("--out", default="", help="output folder (default out/eval_TASK)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -514,7 +519,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = EvalConfig(task=args.task, data=args.data, nuscenes_info=args.nuscenes_info,
                      nuscenes_root=args.nuscenes_root, nuscenes_qa=args.nuscenes_qa, model=args.model,
                      workers=args.workers, stride=args.stride, limit=args.limit, history=args.history,
-                     qa_per_sample=args.qa_per_sample, meteor=not args.no_meteor, device=args.device)
+                     qa_per_sample=args.qa_per_sample, meteor=not args.no_meteor, device=args.device,
+                     direct_plan=args.direct_plan)
     metrics = evaluate(cfg, progress=not args.no_progress)
     out = Path(args.out or os.path.join("out", f"eval_{args.task}"))
     report = write_report(metrics, out)

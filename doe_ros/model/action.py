@@ -8,6 +8,7 @@ The bin embeddings are fixed sinusoids (paper eq. 5: scale 10000 for displacemen
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any, Sequence
 
@@ -207,3 +208,18 @@ def init_number_rows(embedding: nn.Embedding, layout: VocabLayout, cfg: ActionCo
     freeze_rows(embedding, ids)
     return ids
 
+
+
+@torch.no_grad()
+def init_bin_head(lm_head: nn.Linear, layout: VocabLayout, cfg: ActionConfig = ActionConfig(),
+                  std: float = 0.02) -> torch.Tensor:
+    """Start the output rows of the x/y/number and yaw bins as the sinusoidal table (elements ~`std`).
+
+    A free random head treats 4000 displacement bins as unrelated classes; starting from the input table
+    gives neighbouring values similar logits from the first step (the dot product of two rows falls off
+    with the distance of their values), so a small model learns "about 12 m" before it learns "12.34 m".
+    The rows stay trainable. Returns the ids written.
+    """
+    ids, w = sinusoidal_rows(layout, lm_head.in_features, cfg)
+    lm_head.weight[ids.to(lm_head.weight.device)] = (w * std * math.sqrt(2.0)).to(lm_head.weight)
+    return ids

@@ -194,10 +194,15 @@ def save_transformer(
     config: Mapping | None = None,
     extra_state: Mapping[str, torch.Tensor] | None = None,
     extra_files: Mapping[str, bytes | str | Path] | None = None,
+    dtype: torch.dtype | None = None,
 ) -> Path:
-    """Save a model in our format: `config` sections + `transformer`, its weights + `extra_state` (other prefixes)."""
+    """Save a model in our format: `config` sections + `transformer`, its weights + `extra_state` (other prefixes).
+
+    `dtype` converts the transformer's floating-point weights on the way out (None: as they are).
+    """
     cfg = {**(config or {}), TRANSFORMER_SECTION: model.config.to_dict()}
-    state = dict(model.state_dict())
+    state = {k: v.to(dtype) if dtype is not None and v.is_floating_point() else v
+             for k, v in model.state_dict().items()}
     for key in extra_state or {}:
         if key.startswith(TRANSFORMER_PREFIXES):
             raise ValueError(f"extra_state key {key!r} collides with the transformer's {TRANSFORMER_PREFIXES}")

@@ -140,7 +140,11 @@ class DoeConfig:
     # ------------------------------------------------------------------ presets
     @classmethod
     def builtin(cls) -> DoeConfig:
-        """The shipped model: 128x72 input, /8 VQ with 1024 codes (16x9 grid), ~2k BPE, 384-wide x 8 layers."""
+        """The shipped model: 128x72 input, /8 VQ with 1024 codes (16x9 grid), ~2k BPE, 256-wide x 6 layers.
+
+        Sized by measurement for training and running on 2 CPU cores (see models/doe_builtin/MODEL.md): 8.7M
+        transformer parameters train at ~1600 tokens/s there (384 x 8 = 20M: ~1100 tokens/s).
+        """
         layout = compact_layout(n_image_codes=1024, n_text=2048, n_size_tokens=64, pad_to=64)
         return cls(
             name="builtin",
@@ -149,8 +153,8 @@ class DoeConfig:
             image_height=72,
             vq=VQConfig.builtin(),
             transformer=TransformerConfig(
-                vocab_size=layout.size, hidden_size=384, intermediate_size=1024, num_hidden_layers=8,
-                num_attention_heads=6, max_position_embeddings=2048),
+                vocab_size=layout.size, hidden_size=256, intermediate_size=704, num_hidden_layers=6,
+                num_attention_heads=4, max_position_embeddings=2048),
             text_vocab_size=2048,
             plan_encoding="per_step",
             # Doe samples images from the top 200 of 8192 codes; a 1024-code book gets 64 (a proportional 25

@@ -65,8 +65,12 @@ class VQConfig:
 
     @classmethod
     def builtin(cls) -> VQConfig:
-        """The built-in model's tokenizer: /8, so a 128x72 frame is a 16x9 code grid; 1024 codes of dim 64."""
-        return cls()
+        """The built-in model's tokenizer: /8, so a 128x72 frame is a 16x9 code grid; 1024 codes of dim 64.
+
+        32 base channels and one residual block per level (1.2M parameters): the flat-shaded built-in frames
+        need no more; it trains at ~20 images/s on 2 CPU cores and encodes a frame in a few ms.
+        """
+        return cls(ch=32, num_res_blocks=1)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict."""

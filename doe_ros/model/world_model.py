@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from doe_ros.errors import UserError
-from doe_ros.model.action import ActionTokenizer, init_number_rows
+from doe_ros.model.action import ActionTokenizer, init_bin_head, init_number_rows
 from doe_ros.model.checkpoint import is_hf_chameleon, load_config, load_transformer, save_transformer
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.decode import (SampleSpec, VocabMasks, decode_plan, feed, generate_image, generate_text,
@@ -57,7 +57,8 @@ class FrameEntry:
     plan_ids: list[int] | None = None   # plan prompt + plan block + SEP, once appended
     description_ids: list[int] | None = None   # generated description + SEP
     action_ids: list[int] | None = None        # generated action-in-words + SEP
-    plan: np.ndarray | None = None      # the model's (p, 3) cumulative plan for this frame
+    plan: np.ndarray | None = None      # the model's (p, 3) cumulative plan for this frame (reasoned)
+    direct_plan: np.ndarray | None = None  # ... planned straight from the image (no text turns)
     first_wp: np.ndarray | None = None  # waypoint 1 of that plan (the motion it would execute)
 
     @property
@@ -148,6 +149,14 @@ def builtin_corpus() -> list[str]:
 # The model
 
 
+def new_transformer(config: DoeConfig) -> DoeTransformer:
+    """A freshly initialised decoder: frozen sinusoidal bin embeddings, bin output rows from the same table."""
+    transformer = DoeTransformer(config.transformer)
+    init_number_rows(transformer.model.embed_tokens, config.layout, config.action)
+    init_bin_head(transformer.lm_head, config.layout, config.action)
+    return transformer
+
+
 class DoeWorldModel:
     """Doe-1 style world model over a camera stream (see DESIGN.md for the contract)."""
 
@@ -177,10 +186,7 @@ class DoeWorldModel:
         torch.manual_seed(seed)
         text = TextTokenizer.train(list(corpus) if corpus is not None else builtin_corpus(), min(config.text_vocab_size, config.layout.text_count),
                                    config.layout, config.action)
-        vq = VQGAN(config.vq)
-        transformer = DoeTransformer(config.transformer)
-        init_number_rows(transformer.model.embed_tokens, config.layout, config.action)
-        return cls(config, transformer, vq, text)
+        return cls(config, new_transformer(config), VQGAN(config.vq), text)
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu",
@@ -191,6 +197,8 @@ class DoeWorldModel:
         transformer, tcfg = load_transformer(folder, device, dtype)
         if DOE_SECTION in cfg:
             config = DoeConfig.from_dict(cfg[DOE_SECTION]).with_changes(transformer=tcfg)
+            # the bin rows are frozen, so re-writing them is exact for fp32 files and undoes fp16 storage
+            init_number_rows(transformer.model.embed_tokens, config.layout, config.action)
             vq = VQGAN.from_pretrained(folder / VQ_DIR, device=device)
             text = TextTokenizer.load(folder / TEXT_DIR, config.layout)
         elif is_hf_chameleon(cfg):
@@ -209,10 +217,14 @@ class DoeWorldModel:
                             f"model_type 'chameleon'")
         return cls(config, transformer, vq, text)
 
-    def save_pretrained(self, path: str | Path) -> Path:
-        """Write config.json (`doe` + `transformer` sections), model.safetensors, vq/ and text/."""
+    def save_pretrained(self, path: str | Path, dtype: torch.dtype | None = None) -> Path:
+        """Write config.json (`doe` + `transformer` sections), model.safetensors, vq/ and text/.
+
+        `dtype` (e.g. torch.float16) stores the transformer's float weights in that type (the shipped
+        model: half the size); loading on the CPU casts them back to fp32.
+        """
         folder = Path(path)
-        save_transformer(folder, self.transformer, {DOE_SECTION: self.config.to_dict()})
+        save_transformer(folder, self.transformer, {DOE_SECTION: self.config.to_dict()}, dtype=dtype)
         self.vq.save_pretrained(folder / VQ_DIR)
         self.text.save(folder / TEXT_DIR)
         return folder
@@ -256,13 +268,18 @@ class DoeWorldModel:
             self._end(stats)
             return self._text(ids)
 
-    def plan(self, frames: Sequence[Frame]) -> np.ndarray:
-        """Planning: (p, 3) cumulative poses (x, y, yaw) at +0.5 s .. +p*0.5 s in the latest ego frame."""
+    def plan(self, frames: Sequence[Frame], reason: bool = True) -> np.ndarray:
+        """Planning: (p, 3) cumulative poses (x, y, yaw) at +0.5 s .. +p*0.5 s in the latest ego frame.
+
+        `reason=True` is Doe-1's chain (observation -> description -> action in words -> plan);
+        `reason=False` plans straight from the image, in the format of the context frames (image, plan
+        prompt, plan block): no text is generated, so it answers several times faster.
+        """
         with self._lock:
             stats = self._begin("plan")
             entry = self._sync(frames, stats)
             t0 = time.perf_counter()
-            plan = self._plan_tip(entry, stats)
+            plan = self._plan_tip(entry, stats) if reason else self._direct_plan_tip(entry, stats)
             stats.task_ms = _ms(t0)
             self._end(stats)
             return plan.copy()
@@ -496,15 +513,33 @@ class DoeWorldModel:
                     self.transformer, cache, logits, self.masks, SampleSpec(s.answer_temperature, s.answer_top_k),
                     s.max_text_tokens, self._generator())
                 stats.tokens_generated += len(entry.action_ids)
-            logits = self._feed_task(self.builder.prompt_ids(self.config.prompts.plan), stats)
-            ids = decode_plan(self.transformer, cache, logits, self.masks, self.builder.mask_ids())
-            stats.tokens_generated += len(ids)
+            values = self._plan_block(stats)
         finally:
             cache.truncate(tip)
-        values = self.action.decode_plan(ids)
         entry.first_wp = values[0].copy()
         entry.plan = self.builder.decode_blocks(values)
         return entry.plan
+
+    def _direct_plan_tip(self, entry: FrameEntry, stats: CallStats) -> np.ndarray:
+        """Plan for the frame at the tip straight after its image (no text turns); cached."""
+        if entry.direct_plan is not None:
+            return entry.direct_plan
+        tip = self.stream.cache.length
+        try:
+            values = self._plan_block(stats)
+        finally:
+            self.stream.cache.truncate(tip)
+        if entry.first_wp is None:  # a reasoned plan, when there is one, stays the executed motion
+            entry.first_wp = values[0].copy()
+        entry.direct_plan = self.builder.decode_blocks(values)
+        return entry.direct_plan
+
+    def _plan_block(self, stats: CallStats) -> np.ndarray:
+        """Feed the plan prompt at the cache tip and decode one plan block -> (p, 3) encoded waypoints."""
+        logits = self._feed_task(self.builder.prompt_ids(self.config.prompts.plan), stats)
+        ids = decode_plan(self.transformer, self.stream.cache, logits, self.masks, self.builder.mask_ids())
+        stats.tokens_generated += len(ids)
+        return self.action.decode_plan(ids)
 
     # ------------------------------------------------------------------ helpers
     def _generator(self) -> torch.Generator:

@@ -130,6 +130,11 @@ SESSION = [
         "minimum seconds between two history frames (the model's frame period; 0 = keep every frame)",
         (0.0, 10.0), read_only=True,
     ),
+    ParamSpec(
+        "plan_reasoning", True,
+        "plan through the description and the action in words (Doe-1's chain); false = straight from the image (several times faster)",
+        read_only=True,
+    ),
 ]
 
 CAMERA = [

@@ -58,6 +58,7 @@ class SessionConfig:
     dtype: str = "auto"
     history_frames: int = 5
     history_period: float = 0.5
+    plan_reasoning: bool = True         # plan via description + action in words (Doe-1), else from the image
 
     @classmethod
     def from_params(cls, params: dict[str, Any]) -> SessionConfig:
@@ -320,15 +321,19 @@ class DriveSession:
         return entry.description
 
     def plan(self, key: int) -> np.ndarray:
-        """(p, 3) waypoints of frame `key`; the frame's description is generated first (or reused)."""
+        """(p, 3) waypoints of frame `key`. With `plan_reasoning` the frame's description is generated
+        first (or reused) and the plan follows it and the action in words; without, it is planned
+        straight from the image."""
         entry = self._entry(key)
         if entry.plan is not None:
             self._count("plan_hits")
             return entry.plan
         with self._model_lock:
             if entry.plan is None:
-                self.describe(key)
-                plan = np.asarray(self.model.plan(self._frames(entry)), dtype=np.float64)
+                reason = self.config.plan_reasoning
+                if reason:
+                    self.describe(key)
+                plan = np.asarray(self.model.plan(self._frames(entry), reason=reason), dtype=np.float64)
                 entry.plan = plan.reshape(-1, 3)
                 self._count("plan_calls")
             else:

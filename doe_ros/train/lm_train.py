@@ -26,13 +26,13 @@ from torch import nn
 from tqdm import tqdm
 
 from doe_ros.errors import UserError, check_known
-from doe_ros.model.action import freeze_rows, frozen_row_ids, frozen_rows, init_number_rows
+from doe_ros.model.action import freeze_rows, frozen_row_ids, frozen_rows
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.sequence import IGNORE, TokenSequence, collate, doe_loss
 from doe_ros.model.text import TextTokenizer
-from doe_ros.model.transformer import DoeTransformer, TransformerConfig
+from doe_ros.model.transformer import TransformerConfig
 from doe_ros.model.vq import VQGAN
-from doe_ros.model.world_model import DoeWorldModel
+from doe_ros.model.world_model import DoeWorldModel, new_transformer
 from doe_ros.train.config_file import load_config
 from doe_ros.train.data import (TASKS, DataConfig, TokenizedDataset, cache_codes, eval_indices, make_builder,
                                 open_shards, train_text_tokenizer)
@@ -225,9 +225,7 @@ def build_model(cfg: LMTrainConfig, ds, vq_dir: str | Path | None, resume: Path 
         config = cfg.doe_config(vq)
         text = text_from_rank0(ds, config, env)
         torch.manual_seed(cfg.seed)  # identical initial weights on every rank
-        transformer = DoeTransformer(config.transformer)
-        init_number_rows(transformer.model.embed_tokens, config.layout, config.action)
-        model = DoeWorldModel(config, transformer, vq, text)
+        model = DoeWorldModel(config, new_transformer(config), vq, text)
     # loading stores q/k/v and gate/up fused for fast decoding; gradients must reach the separate Parameters
     model.transformer.set_decode_layout(False)
     emb = model.transformer.model.embed_tokens

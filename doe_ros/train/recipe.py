@@ -5,7 +5,7 @@
    (seeds of `heldout-v1`) for periodic evaluation.
 2. Train the VQ tokenizer on the training frames.
 3. Tokenize every frame once (cached next to the shards) and train the world model.
-4. Copy the final model to `OUT/doe_builtin` with this recipe's config.
+4. Save the final model to `OUT/doe_builtin` (weights in fp16) with this recipe's config.
 
 Every stage skips work that is already done (complete shards, a trained VQ with the same config, LM
 checkpoints to resume from), so an interrupted run continues where it stopped. Under torchrun, rank 0
@@ -21,9 +21,13 @@ import shutil
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+import torch
+
 from doe_ros.data.splits import HELDOUT_SPLIT, SCENARIOS
 from doe_ros.errors import UserError, check_known
+from doe_ros.model.world_model import DoeWorldModel
 from doe_ros.train.distributed import DistEnv, barrier, init_distributed
+from doe_ros.train.data import DataConfig, TaskMix
 from doe_ros.train.lm_train import LATEST_FILE, LMTrainConfig, train_lm
 from doe_ros.train.optim import OptimConfig
 from doe_ros.train.vq_train import CONFIG_FILE as VQ_CONFIG_FILE
@@ -67,13 +71,18 @@ class RecipeConfig:
                        lm=LMTrainConfig(steps=100, global_batch=8, micro_batch=4,
                                         optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=20),
                                         eval_every=50, eval_examples=32, save_every=50, log_every=10))
-        if scale == "full":
-            return cls(scale="full", train_episodes=150, heldout_episodes=10,
-                       vq=VQTrainConfig(steps=20000, batch_size=32, warmup_steps=500, dead_code_steps=200,
-                                        log_every=50, save_every=1000),
-                       lm=LMTrainConfig(steps=20000, global_batch=24, micro_batch=4,
-                                        optim=OptimConfig(lr=6e-4, min_lr=6e-5, warmup_steps=500),
-                                        eval_every=1000, eval_examples=256, save_every=1000, log_every=20))
+        if scale == "full":  # the shipped model: ~1.5 h on 2 CPU cores under torchrun (MODEL.md)
+            return cls(scale="full", train_episodes=100, heldout_episodes=10,
+                       vq=VQTrainConfig(steps=1500, batch_size=8, lr=5e-4, min_lr=5e-5, warmup_steps=50,
+                                        dead_code_steps=100, log_every=25, save_every=500),
+                       lm=LMTrainConfig(steps=1500, global_batch=8, micro_batch=1,
+                                        optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=100),
+                                        # context frames' plan blocks labelled too: obs -> plan on every
+                                        # frame of every example, the planner's text-free path (paper eq. 6)
+                                        data=DataConfig(mix=TaskMix(describe=0.3, qa=0.15, counterfactual=0.1,
+                                                                    plan=0.25, imagine=0.2),
+                                                        label_history=True),
+                                        eval_every=250, eval_examples=32, save_every=250, log_every=10))
         raise UserError(f"--scale {scale!r}: expected one of {SCALES}")
 
     @classmethod
@@ -160,7 +169,8 @@ def run_recipe(out: str | Path, cfg: RecipeConfig, env: DistEnv | None = None) -
     if env.is_main:
         if target.exists():
             shutil.rmtree(target)
-        shutil.copytree(final, target)
+        # fp16 on disk halves the shipped folder; every load on the CPU runs it in fp32
+        DoeWorldModel.from_pretrained(final, device="cpu").save_pretrained(target, dtype=torch.float16)
         (target / RECIPE_FILE).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n", encoding="utf-8")
         log.info("recipe: the built-in model is in %s", target)
     barrier(env)

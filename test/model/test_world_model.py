@@ -207,6 +207,26 @@ def test_description_is_cached_per_frame(model):
     assert model.describe(frames) == text and model.last_stats.tokens_generated == 0
 
 
+def test_direct_plan_generates_no_text_and_leaves_the_context(model):
+    frames = make_frames(3, seed=9)
+    model.reset()
+    model.describe(frames[:2])
+    length = model.stream.cache.length
+    plan = model.plan(frames, reason=False)
+    s, entry = model.last_stats, model.stream.frames[-1]
+    assert plan.shape == (TINY.horizon, 3) and np.all(np.isfinite(plan))
+    assert s.tokens_generated == 5 * TINY.horizon  # the plan block only: no description, no action text
+    assert entry.description_ids is None and entry.action_ids is None and entry.first_wp is not None
+    n = len(model.builder.prompt_ids(TINY.prompts.plan))
+    assert s.tokens_prompt == n
+    before = model.next_token_logits()
+    assert np.array_equal(model.plan(frames, reason=False), plan) and model.last_stats.tokens_generated == 0
+    assert torch.equal(model.next_token_logits(), before)
+    assert model.stream.cache.length > length  # the new frame joined the context, the plan turn did not
+    model.plan(frames)  # the reasoned plan is its own (cached separately), with its text turns
+    assert model.last_stats.tokens_generated > 5 * TINY.horizon
+
+
 def test_unknown_ego_motion_uses_the_planned_first_waypoint(model):
     frames = make_frames(2, seed=8)
     blind = Frame(frames[1].image, frames[1].stamp_ns, None)

@@ -64,6 +64,20 @@ def test_one_frame_shared_by_all_tasks_computes_each_once(session):
     assert s["describe_hits"] == 1 and s["imagine_hits"] == 1
 
 
+def test_plan_without_reasoning_skips_the_description(model_dir):
+    s = DriveSession.get_or_create(SessionConfig(model_path=str(model_dir), history_frames=3, plan_reasoning=False))
+    try:
+        key = s.observe(_image(1), 10 * NS)
+        plan = s.plan(key)
+        assert plan.shape == (6, 3) and np.all(np.isfinite(plan))
+        snap = s.snapshot()
+        assert (snap["plan_calls"], snap["describe_calls"]) == (1, 0)  # planned straight from the image
+        assert s.model.last_stats.tokens_generated == 5 * 6
+        assert isinstance(s.describe(key), str)  # perception still describes the frame on its own
+    finally:
+        s.release()
+
+
 def test_concurrent_callers_share_one_computation(session):
     key = session.observe(_image(1), 20 * NS)
     results: list[str] = []

@@ -1,0 +1,96 @@
+"""The shipped built-in model (models/doe_builtin, MODEL.md): it loads within its size budget, every task
+answers in the contract's types, and on held-out frames it never saw its description names the lane count
+the world says (computed here from a freshly simulated held-out episode, not a stored string)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from doe_ros.model.frame import Frame
+from doe_ros.resources import find_resource
+
+SIZE_LIMIT_BYTES = 40 * 1024 * 1024
+# held-out split heldout-v1: seeds 900000..900099; the first frames of two scenarios with different roads
+HELDOUT_CASES = [("highway", 900_001), ("merge", 900_002)]
+FRAMES = 3
+
+
+@pytest.fixture(scope="module")
+def shipped() -> Path:
+    path = find_resource("models/doe_builtin")
+    assert path is not None and (path / "config.json").is_file(), \
+        "models/doe_builtin is missing: the package ships its trained built-in model (see MODEL.md)"
+    return path
+
+
+@pytest.fixture(scope="module")
+def model(shipped):
+    from doe_ros.model.world_model import DoeWorldModel
+
+    return DoeWorldModel.from_pretrained(shipped, device="cpu")
+
+
+def heldout_frames(scenario: str, seed: int, size: tuple[int, int]) -> tuple[list[Frame], dict]:
+    """The first FRAMES frames of a held-out episode rendered at the model's input size, and the last one's facts."""
+    from doe_ros.world.episode import generate_episode
+
+    width, height = size
+    ep = generate_episode(scenario, seed, {"frames": FRAMES, "camera": {"width": width, "height": height}})
+    frames = [Frame(f.image, f.stamp_ns, None if f.ego_motion is None else np.asarray(f.ego_motion))
+              for f in ep.frames]
+    return frames, ep.frames[-1].facts
+
+
+def test_shipped_folder_is_complete_and_within_budget(shipped):
+    files = [p for p in shipped.rglob("*") if p.is_file()]
+    total = sum(p.stat().st_size for p in files)
+    assert total <= SIZE_LIMIT_BYTES, f"{shipped} holds {total / 2**20:.1f} MiB (limit 40 MiB)"
+    names = {p.relative_to(shipped).as_posix() for p in files}
+    assert {"config.json", "model.safetensors", "MODEL.md"} <= names
+    assert any(n.startswith("vq/") for n in names) and any(n.startswith("text/") for n in names)
+
+
+def test_shipped_model_is_the_trained_builtin(model):
+    from doe_ros.model.config import DoeConfig
+    from doe_ros.world.narrator import parse_facts
+
+    b = DoeConfig.builtin()
+    assert model.config.grid == b.grid and model.config.transformer == b.transformer
+    assert model.config.vq == b.vq
+    # trained: it speaks the narrator's language (an untrained model's text parses to no facts)
+    frames, _ = heldout_frames("highway", 900_000, (model.config.image_width, model.config.image_height))
+    model.reset()
+    facts = parse_facts(model.describe(frames))
+    assert {"road", "lane_index", "lane_count"} <= set(facts), facts
+
+
+def test_outputs_are_well_formed(model):
+    frames, _ = heldout_frames("roundabout", 900_003, (model.config.image_width, model.config.image_height))
+    model.reset()
+    text = model.describe(frames)
+    assert isinstance(text, str) and text.strip()
+    answer = model.answer(frames, "What should be the next move?")
+    assert isinstance(answer, str) and answer.strip()
+    plan = model.plan(frames)
+    assert plan.shape == (model.config.horizon, 3) and np.all(np.isfinite(plan))
+    # a plan of a car on a road: forward, within the speed range of the world (< 40 m/s)
+    assert 0.0 <= plan[-1, 0] <= 40.0 * model.config.step_s * model.config.horizon
+    imagined = model.imagine(frames, plan[:1])
+    assert len(imagined) == 1
+    assert imagined[0].shape == (model.config.image_height, model.config.image_width, 3)
+    assert imagined[0].dtype == np.uint8
+
+
+@pytest.mark.parametrize("scenario,seed", HELDOUT_CASES)
+def test_description_names_the_right_lane_count(model, scenario, seed):
+    from doe_ros.world.narrator import parse_facts
+
+    frames, truth = heldout_frames(scenario, seed, (model.config.image_width, model.config.image_height))
+    model.reset()
+    text = model.describe(frames)
+    stated = parse_facts(text)
+    assert "lane_count" in stated, f"no lane sentence in {text!r}"
+    assert stated["lane_count"] == truth["lane_count"], f"{text!r} vs truth {truth}"
