@@ -32,7 +32,8 @@ from doe_ros.errors import UserError
 
 TASKS = ("planning", "vqa", "video")
 IMAGINE_STEPS = (1, 3)          # imagined frames compared: +0.5 s and +1.5 s
-DESCRIPTION_FACTS = ("lane_index", "lead_present", "lead_distance", "lead_rel_speed")
+DESCRIPTION_FACTS = ("lane_index", "lane_count", "lead_present", "lead_distance", "lead_rel_speed")
+ACTION_FACTS = ("action",)      # stated by the action-in-words turn that follows the description
 CHUNKS_PER_WORKER = 4           # work items per worker: a balanced pool without losing context reuse
 RANDOM_MODELS = {"random": "builtin", "random-builtin": "builtin", "random-tiny": "tiny"}
 RANDOM_SEED = 0
@@ -221,6 +222,7 @@ def _work(indices: list[int]) -> list[dict]:
             if model is not None:
                 frames = model_frames(window)
                 item["description"] = model.describe(frames)
+                item["action_text"] = model.answer(frames, model.config.prompts.action)
                 item["answers"] = [model.answer(frames, q.question) for q in _qa_subset(sample, cfg.qa_per_sample)]
         else:
             item = _video_item(source, model, window, i)
@@ -350,12 +352,18 @@ def _score_vqa(source: SampleSource, results: list[dict], cfg: EvalConfig) -> di
         out["descriptions"] = _drop_per_sample(caption_scores({k: preds[k] for k in usable}, usable, meteor=cfg.meteor))
     else:
         out["reasons"]["descriptions"] = "the data has no reference descriptions"
-    specs = [s for s in DEFAULT_FACTS if s.key in DESCRIPTION_FACTS] or [FactSpec(k) for k in DESCRIPTION_FACTS]
+    keys = DESCRIPTION_FACTS + ACTION_FACTS
+    specs = [s for s in DEFAULT_FACTS if s.key in keys] or [FactSpec(k) for k in keys]
     truth = [source[r["index"]].facts for r in results]
     if any(any(t.get(s.key) is not None for s in specs) for t in truth):
-        out["facts"] = fact_accuracy([parse_facts(r["description"]) for r in results], truth, specs)
+        stated = []
+        for r in results:  # the description's facts, and the action from the action-in-words answer
+            facts = {k: v for k, v in parse_facts(r["description"]).items() if k in DESCRIPTION_FACTS}
+            facts.update({k: v for k, v in parse_facts(r.get("action_text", "")).items() if k in ACTION_FACTS})
+            stated.append(facts)
+        out["facts"] = fact_accuracy(stated, truth, specs)
     else:
-        out["reasons"]["facts"] = "the data's facts hold none of " + ", ".join(DESCRIPTION_FACTS)
+        out["reasons"]["facts"] = "the data's facts hold none of " + ", ".join(keys)
     answers, answer_refs, cf_pred, cf_ref = {}, {}, {}, {}
     for r in results:
         s = source[r["index"]]

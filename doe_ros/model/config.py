@@ -43,7 +43,7 @@ class Prompts:
 class SamplingConfig:
     """Per-modality decoding (Doe-1's configs/nusc.py intended values; temperature 0 = greedy).
 
-    Plans are always greedy. Sampling is seeded with `seed` on every call, so the same inputs give the
+    Plans are always deterministic (argmax, or the nucleus mean with `plan_value_mean`). Sampling is seeded with `seed` on every call, so the same inputs give the
     same outputs (replays stay deterministic).
     """
 
@@ -55,6 +55,9 @@ class SamplingConfig:
     image_top_k: int = 200
     cfg_scale: float = 3.0            # Lumina-mGPT's default guidance; 1.0 skips the unconditional branch
     max_text_tokens: int = 96
+    # plans: each bin is the nucleus mean of the model's distribution (decode.nucleus_mean_id), not the
+    # argmax (Doe-1); both are greedy and deterministic
+    plan_value_mean: bool = False
     seed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
@@ -159,7 +162,9 @@ class DoeConfig:
             plan_encoding="per_step",
             # Doe samples images from the top 200 of 8192 codes; a 1024-code book gets 64 (a proportional 25
             # makes small codebooks collapse onto a few flat textures)
-            sampling=SamplingConfig(image_top_k=64),
+            # plans decode each bin as the nucleus mean: held-out L2 at 3 s 36% lower than the argmax at
+            # 500 training steps (4.6 vs 7.3 m over 60 samples), see MODEL.md
+            sampling=SamplingConfig(image_top_k=64, plan_value_mean=True),
         )
 
     @classmethod

@@ -35,10 +35,15 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class SampleSpec:
-    """How one modality is sampled: temperature 0 = greedy argmax; top_k 0 = no truncation."""
+    """How one modality is sampled: temperature 0 = greedy argmax; top_k 0 = no truncation.
+
+    `value_mean` (number and action bins only): instead of the most likely bin, the bin nearest the
+    probability-weighted mean of the likeliest bins (the `VALUE_TOP_P` nucleus); deterministic.
+    """
 
     temperature: float = 0.0
     top_k: int = 0
+    value_mean: bool = False
 
 
 GREEDY = SampleSpec()
@@ -228,10 +233,33 @@ def guided_scores(cond: torch.Tensor, uncond: torch.Tensor, scale: float) -> tor
     return scale * (cond - uncond) + uncond
 
 
+VALUE_TOP_P = 0.9  # probability mass of the bins averaged by `value_mean`
+
+
+def nucleus_mean_id(scores: torch.Tensor) -> int:
+    """The id nearest the probability-weighted mean id of the top-p nucleus of masked (V,) scores.
+
+    For ordered bins (a contiguous id range standing for evenly spaced values) the mean id is the mean
+    value: the L2-optimal point estimate of the value under the model, where the argmax of a broad
+    distribution jumps between neighbouring modes. The mean is rounded to the nearest allowed id.
+    """
+    probs = torch.softmax(scores.float(), dim=-1)
+    p, ids = torch.sort(probs, descending=True)
+    keep = int(torch.searchsorted(torch.cumsum(p, 0), torch.tensor(VALUE_TOP_P)).clamp(max=len(p) - 1)) + 1
+    p, ids = p[:keep], ids[:keep]
+    mean = float((p * ids.to(p.dtype)).sum() / p.sum())
+    nearest = int(round(mean))
+    if torch.isfinite(scores[nearest]):  # inside the allowed range (bins are contiguous id ranges)
+        return nearest
+    return int(ids[torch.argmin((ids.to(p.dtype) - mean).abs())])
+
+
 def sample(scores: torch.Tensor, allowed: torch.Tensor, spec: SampleSpec,
            generator: torch.Generator | None) -> int:
-    """Pick one id among `allowed` from (V,) scores: greedy, or temperature + top-k sampling."""
+    """Pick one id among `allowed` from (V,) scores: greedy, value mean, or temperature + top-k sampling."""
     scores = scores.float().masked_fill(~allowed, float("-inf"))
+    if spec.value_mean:
+        return nucleus_mean_id(scores)
     if spec.temperature <= 0:
         return int(scores.argmax())
     scores = scores / spec.temperature
@@ -346,16 +374,18 @@ def image_block_codes(ids: list[int], layout: "VocabLayout", unit: int = 1) -> t
 
 @torch.inference_mode()
 def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, masks: VocabMasks,
-                mask_ids: list[int]) -> list[int]:
-    """Waypoint 1 greedily under `PlanGrammar`, then `[EOA] + mask_ids + [SEP]` in one forward pass.
+                mask_ids: list[int], value_mean: bool = False) -> list[int]:
+    """Waypoint 1 under `PlanGrammar`, then `[EOA] + mask_ids + [SEP]` in one forward pass.
 
     The logits at chunk positions 0 .. len(mask_ids)-1 (EOA and all masks but the last; the reference's
-    `logits[-27:-2]`) predict the real tokens the masks stand for; each slot's argmax is restricted to
-    its bin range (BOA/EOA slots are written as anchors). Returns 5 * p ids `[BOA x y yaw EOA] x p`; the
-    cache ends up holding the whole plan block including SEP.
+    `logits[-27:-2]`) predict the real tokens the masks stand for; each slot is restricted to its bin
+    range (BOA/EOA slots are written as anchors). Every bin is the argmax, or with `value_mean` the bin
+    nearest the nucleus mean (`nucleus_mean_id`). Returns 5 * p ids `[BOA x y yaw EOA] x p`; the cache
+    ends up holding the whole plan block including SEP.
     """
     lay = masks.layout
-    wp1, _ = generate(model, cache, logits, PlanGrammar(masks), GREEDY, feed_last=False)
+    pick = nucleus_mean_id if value_mean else (lambda s: int(s.argmax()))
+    wp1, _ = generate(model, cache, logits, PlanGrammar(masks), SampleSpec(value_mean=value_mean), feed_last=False)
     chunk = [wp1[-1], *mask_ids, lay.sep]
     x = torch.tensor([chunk], dtype=torch.long, device=model.lm_head.weight.device)
     out = model(x, cache)[0].float()
@@ -368,5 +398,5 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
         elif slot == TOKENS_PER_WAYPOINT - 1:
             ids.append(lay.eoa)
         else:
-            ids.append(int(out[j].masked_fill(~slot_masks[slot], float("-inf")).argmax()))
+            ids.append(pick(out[j].masked_fill(~slot_masks[slot], float("-inf"))))
     return ids

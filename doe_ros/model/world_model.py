@@ -537,7 +537,8 @@ class DoeWorldModel:
     def _plan_block(self, stats: CallStats) -> np.ndarray:
         """Feed the plan prompt at the cache tip and decode one plan block -> (p, 3) encoded waypoints."""
         logits = self._feed_task(self.builder.prompt_ids(self.config.prompts.plan), stats)
-        ids = decode_plan(self.transformer, self.stream.cache, logits, self.masks, self.builder.mask_ids())
+        ids = decode_plan(self.transformer, self.stream.cache, logits, self.masks, self.builder.mask_ids(),
+                          value_mean=self.config.sampling.plan_value_mean)
         stats.tokens_generated += len(ids)
         return self.action.decode_plan(ids)
 

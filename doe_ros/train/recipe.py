@@ -40,6 +40,7 @@ MODEL_DIR = "doe_builtin"
 WORK_DIR = "doe_builtin_work"
 RECIPE_FILE = "recipe.json"
 MANIFEST = "manifest.json"
+CARD_FILE = "MODEL.md"
 
 
 @dataclass(frozen=True)
@@ -75,7 +76,7 @@ class RecipeConfig:
             return cls(scale="full", train_episodes=100, heldout_episodes=10,
                        vq=VQTrainConfig(steps=1500, batch_size=8, lr=5e-4, min_lr=5e-5, warmup_steps=50,
                                         dead_code_steps=100, log_every=25, save_every=500),
-                       lm=LMTrainConfig(steps=1500, global_batch=8, micro_batch=1,
+                       lm=LMTrainConfig(steps=1800, global_batch=8, micro_batch=1,
                                         optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=100),
                                         # context frames' plan blocks labelled too: obs -> plan on every
                                         # frame of every example, the planner's text-free path (paper eq. 6)
@@ -167,11 +168,14 @@ def run_recipe(out: str | Path, cfg: RecipeConfig, env: DistEnv | None = None) -
                      eval_data=heldout_dir if cfg.heldout_episodes > 0 else None, env=env)
     target = out / MODEL_DIR
     if env.is_main:
+        card = (target / CARD_FILE).read_text(encoding="utf-8") if (target / CARD_FILE).is_file() else None
         if target.exists():
             shutil.rmtree(target)
         # fp16 on disk halves the shipped folder; every load on the CPU runs it in fp32
         DoeWorldModel.from_pretrained(final, device="cpu").save_pretrained(target, dtype=torch.float16)
         (target / RECIPE_FILE).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n", encoding="utf-8")
+        if card is not None:  # the model card documents the recipe; re-measure with its eval commands
+            (target / CARD_FILE).write_text(card, encoding="utf-8")
         log.info("recipe: the built-in model is in %s", target)
     barrier(env)
     return target

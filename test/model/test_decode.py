@@ -9,7 +9,7 @@ import torch
 from doe_ros.model.action import ActionTokenizer
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.decode import (GREEDY, ImageGrammar, SampleSpec, TextGrammar, Trace, VocabMasks, decode_plan, feed,
-                                  generate, generate_image, generate_text, guided_scores, image_block_codes)
+                                  generate, nucleus_mean_id, generate_image, generate_text, guided_scores, image_block_codes)
 from doe_ros.model.transformer import DoeTransformer
 
 CFG = DoeConfig.tiny()
@@ -158,3 +158,22 @@ def test_image_block_codes_rejects_malformed_blocks():
         image_block_codes(good[:5] + [LAY.image_code_ids[2], LAY.eoi], LAY)
     with pytest.raises(ValueError, match="BOI"):
         image_block_codes(good[1:], LAY)
+
+
+def test_value_mean_picks_the_bin_nearest_the_nucleus_mean():
+    scores = torch.full((20,), float("-inf"))
+    scores[[4, 5, 6]] = torch.log(torch.tensor([0.45, 0.1, 0.45]))
+    assert nucleus_mean_id(scores) == 5  # the argmax (4 or 6) would sit 1 bin off the mean
+    scores[[4, 5, 6]] = torch.log(torch.tensor([0.6, 0.3, 0.1]))
+    assert nucleus_mean_id(scores) == 4  # the 90% nucleus is {4, 5}: mean 4.33
+    scores = torch.full((20,), -1e4)
+    scores[10] = 0.0
+    assert nucleus_mean_id(scores) == 10  # a peaked distribution: its argmax
+
+
+def test_value_mean_plans_stay_valid(model, masks):
+    act = ActionTokenizer(CFG.action, LAY)
+    cache, logits, _ = _context(model, 1)
+    ids = decode_plan(model, cache, logits, masks, act.mask_ids(CFG.horizon - 1), value_mean=True)
+    plan = act.decode_plan(ids)  # strict: anchors and bin ranges
+    assert plan.shape == (CFG.horizon, 3) and np.all(np.isfinite(plan))

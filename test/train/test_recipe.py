@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
+from safetensors import safe_open
 
 from doe_ros.cli import main
 from doe_ros.data.shards import ShardDataset
@@ -39,18 +41,23 @@ def test_builtin_command_runs_every_stage_then_reuses_them(tmp_path):
     assert saved["lm"]["steps"] == 2 and saved["vq"]["steps"] == 2 and saved["scale"] == "small"
     assert (work / "lm" / "eval_log.csv").read_text().count("\n") == 2  # header + the final evaluation
 
+    with safe_open(str(out / "doe_builtin" / "model.safetensors"), "pt") as f:  # shipped in fp16
+        assert {f.get_tensor(k).dtype for k in f.keys()} == {torch.float16}
+    (out / "doe_builtin" / "MODEL.md").write_text("the card\n")
+
     vq_stamp = (work / "vq" / "vq.safetensors").stat().st_mtime_ns
     shard_stamp = (work / "data" / "train" / "manifest.json").stat().st_mtime_ns
     assert main(["train", "builtin", "--out", str(out), "--device", "cpu", "--config", str(cfg_file)]) == 0
     assert (work / "vq" / "vq.safetensors").stat().st_mtime_ns == vq_stamp
     assert (work / "data" / "train" / "manifest.json").stat().st_mtime_ns == shard_stamp
     assert (work / "lm" / "train_log.csv").read_text().count("\n") == 3  # resumed at step 2: no new steps
+    assert (out / "doe_builtin" / "MODEL.md").read_text() == "the card\n"  # the card survives a re-run
 
 
 def test_presets_and_bad_recipe_keys():
     small, full = RecipeConfig.preset("small"), RecipeConfig.preset("full")
     assert full.train_episodes > small.train_episodes and full.lm.steps > small.lm.steps
-    assert full.lm.model == "builtin" and full.lm.global_batch == 24
+    assert full.lm.model == "builtin" and full.lm.global_batch == 8 and full.lm.data.label_history
     with pytest.raises(UserError, match="train_episodez"):
         RecipeConfig.from_dict({"train_episodez": 3})
     with pytest.raises(UserError, match="stepz"):

@@ -23,6 +23,7 @@ class FactSpec:
 
 DEFAULT_FACTS = (
     FactSpec("lane_index"),
+    FactSpec("lane_count"),
     FactSpec("lead_present"),
     FactSpec("lead_distance", tolerance=2.0),    # metres
     FactSpec("lead_rel_speed", tolerance=1.0),   # m/s
