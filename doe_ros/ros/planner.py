@@ -42,7 +42,10 @@ class PlannerNode(CameraNode):
         frame_id = self.get_parameter("base_frame_id").value
         stamp_ns = time_to_ns(header.stamp)
         self._path_pub.publish(plan_to_path(plan, stamp_ns, frame_id, self.session.plan_dt_s))
-        self._markers_pub.publish(plan_markers(plan, self.session.describe(key), stamp_ns, frame_id))
+        # the marker shows the frame's description; planning from the image alone never waits for one
+        reasoned = self.session.config.plan_reasoning
+        text = self.session.describe(key) if reasoned else (self.session.known_description(key) or "")
+        self._markers_pub.publish(plan_markers(plan, text, stamp_ns, frame_id))
         return True
 
 

@@ -305,6 +305,10 @@ class DriveSession:
 
     # --- model tasks -----------------------------------------------------------------------------
 
+    def known_description(self, key: int) -> str | None:
+        """The description of frame `key` if some node already had it generated, else None (never generates)."""
+        return self._entry(key).description
+
     def describe(self, key: int) -> str:
         """The description of frame `key` (generated once per frame, shared by every node)."""
         entry = self._entry(key)

@@ -53,8 +53,8 @@ ZONE_PHRASES: dict[tuple[str, str], str] = {
 _PHRASE_ZONE = {v: k for k, v in ZONE_PHRASES.items()}
 
 # field name -> (regex, parser)
-_INT = (r"-?\d+", int)
-_FLOAT = (r"-?\d+\.\d", float)
+_INT = (r"-?\d+(?:\.0+)?", lambda v: int(float(v)))  # "19" or, from number tokens, "19.00"
+_FLOAT = (r"-?\d+(?:\.\d+)?", float)
 _FIELDS = {
     "lane_index": _INT, "lane_count": _INT, "target_speed": _INT,
     "ego_speed": _FLOAT, "lead_distance": _FLOAT, "lead_rel_speed": _FLOAT,

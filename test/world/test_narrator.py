@@ -84,3 +84,9 @@ def test_action_labels():
     assert action_label(_state(scenario="intersection"), 8.0, turning, valid) == "turn_right"
     for action in ACTIONS:
         assert parse_facts(action_sentence(action, 24, np.random.default_rng(0)))["action"] == action
+
+
+def test_numbers_parse_whatever_their_decimals():
+    # the model's number tokens decode with two decimals (0.02 steps) and may drop them: "16.70", "25"
+    facts = parse_facts("Its speed is 25 m/s. The lead vehicle is 16.70 m ahead; its relative speed is -5.70 m/s.")
+    assert facts["ego_speed"] == 25.0 and facts["lead_distance"] == 16.7 and facts["lead_rel_speed"] == -5.7
