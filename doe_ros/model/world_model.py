@@ -279,7 +279,7 @@ class DoeWorldModel:
             stats = self._begin("plan")
             entry = self._sync(frames, stats)
             t0 = time.perf_counter()
-            plan = self._plan_tip(entry, stats) if reason else self._direct_plan_tip(entry, stats)
+            plan = self._plan_tip(entry, stats, reason)
             stats.task_ms = _ms(t0)
             self._end(stats)
             return plan.copy()
@@ -416,8 +416,8 @@ class DoeWorldModel:
             if frame.ego_motion is not None:
                 first = np.asarray(frame.ego_motion, dtype=np.float64)
             else:  # unknown motion: assume the model executed its own first waypoint
-                if prev.first_wp is None:
-                    self._plan_tip(prev, stats)
+                if prev.first_wp is None:  # planned in the context frames' own format: no text turns
+                    self._plan_tip(prev, stats, reason=False)
                 first = prev.first_wp
             prev.plan_ids = b.prompt_ids(self.config.prompts.plan) + b.plan_block_ids(first)
             ids = prev.plan_ids + ids  # one prefill for the previous plan block and this image
@@ -495,44 +495,38 @@ class DoeWorldModel:
         entry.description_ids = ids
         return ids
 
-    def _plan_tip(self, entry: FrameEntry, stats: CallStats) -> np.ndarray:
-        """Plan for the frame at the tip (description, action in words, waypoint 1, masks); cached."""
-        if entry.plan is not None:
-            return entry.plan
+    def _plan_tip(self, entry: FrameEntry, stats: CallStats, reason: bool = True) -> np.ndarray:
+        """Plan for the frame at the tip; cached per mode. `reason`: after the description and the action in
+        words (Doe-1), else straight after the image (the context frames' format)."""
+        cached = entry.plan if reason else entry.direct_plan
+        if cached is not None:
+            return cached
         cache = self.stream.cache
         tip = cache.length
         try:
-            self._description(entry, stats)
-            prompt = self.builder.prompt_ids(self.config.prompts.action)
-            if entry.action_ids is not None:
-                self._feed_task(prompt + entry.action_ids, stats)
-            else:
-                logits = self._feed_task(prompt, stats)
-                s = self.config.sampling
-                entry.action_ids, _ = generate_text(
-                    self.transformer, cache, logits, self.masks, SampleSpec(s.answer_temperature, s.answer_top_k),
-                    s.max_text_tokens, self._generator())
-                stats.tokens_generated += len(entry.action_ids)
+            if reason:
+                self._description(entry, stats)
+                prompt = self.builder.prompt_ids(self.config.prompts.action)
+                if entry.action_ids is not None:
+                    self._feed_task(prompt + entry.action_ids, stats)
+                else:
+                    logits = self._feed_task(prompt, stats)
+                    s = self.config.sampling
+                    entry.action_ids, _ = generate_text(
+                        self.transformer, cache, logits, self.masks, SampleSpec(s.answer_temperature, s.answer_top_k),
+                        s.max_text_tokens, self._generator())
+                    stats.tokens_generated += len(entry.action_ids)
             values = self._plan_block(stats)
         finally:
             cache.truncate(tip)
-        entry.first_wp = values[0].copy()
-        entry.plan = self.builder.decode_blocks(values)
-        return entry.plan
-
-    def _direct_plan_tip(self, entry: FrameEntry, stats: CallStats) -> np.ndarray:
-        """Plan for the frame at the tip straight after its image (no text turns); cached."""
-        if entry.direct_plan is not None:
-            return entry.direct_plan
-        tip = self.stream.cache.length
-        try:
-            values = self._plan_block(stats)
-        finally:
-            self.stream.cache.truncate(tip)
-        if entry.first_wp is None:  # a reasoned plan, when there is one, stays the executed motion
+        if reason or entry.first_wp is None:  # a reasoned plan, when there is one, is the executed motion
             entry.first_wp = values[0].copy()
-        entry.direct_plan = self.builder.decode_blocks(values)
-        return entry.direct_plan
+        plan = self.builder.decode_blocks(values)
+        if reason:
+            entry.plan = plan
+        else:
+            entry.direct_plan = plan
+        return plan
 
     def _plan_block(self, stats: CallStats) -> np.ndarray:
         """Feed the plan prompt at the cache tip and decode one plan block -> (p, 3) encoded waypoints."""
