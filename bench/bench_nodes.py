@@ -89,11 +89,21 @@ def bag_frames(bag: Path) -> list[np.ndarray]:
 
 
 NODE_NAMES = ("perception", "planner", "predictor")
+CALL_KEYS = ("vq_ms", "context_ms", "task_ms", "total_ms", "tokens_encoded", "tokens_reused", "tokens_prompt",
+             "tokens_generated", "frames_encoded", "frames_restored")
+
+
+def model_call_means(before: dict, after: dict) -> dict:
+    """Per model call over the measured window (all tasks): where the time goes (VQ encoding, context
+    prefill, the task at the tip) and how many tokens each call encoded, reused and generated."""
+    calls = after.get("calls", 0) - before.get("calls", 0)
+    means = {k: round((after.get(k, 0) - before.get(k, 0)) / calls, 1) if calls else None for k in CALL_KEYS}
+    return {"calls": calls, **means}
 
 
 def run(model: Path, duration: float, warmup: float, rate: float, history: int, horizon: int,
         hw: tuple[int, int], frames: list[np.ndarray] | None = None, node_names: tuple[str, ...] = NODE_NAMES,
-        plan_reasoning: bool = True) -> dict:
+        plan_reasoning: bool = True, threads: int = 1) -> dict:
     """The benchmark itself; returns the JSON report."""
     import rclpy
     from rclpy.context import Context
@@ -123,7 +133,8 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         t_load = time.monotonic()
         nodes = create_nodes(context=context, classes=classes, parameter_overrides=[
             Parameter("model_path", value=str(model)), Parameter("history_frames", value=int(history)),
-            Parameter("horizon", value=int(horizon)), Parameter("plan_reasoning", value=bool(plan_reasoning))])
+            Parameter("horizon", value=int(horizon)), Parameter("plan_reasoning", value=bool(plan_reasoning)),
+            Parameter("num_threads", value=int(threads))])
         load_s = time.monotonic() - t_load
         for node in nodes:
             executor.add_node(node)
@@ -138,6 +149,8 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         for node in nodes:  # measure the steady state only
             node.latency.reset()
         before = {n.get_name(): n.counters.snapshot() for n in nodes}
+        model = nodes[0].session.model
+        totals0 = dict(model.totals)
         rss0 = rss_bytes()
         t0 = time.monotonic()
         published0 = camera.published
@@ -155,7 +168,8 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             "predictor_horizon": horizon, "published_frames": published,
             "rss_mib_after_warmup": round(rss0 / 2**20, 1), "rss_mib_end": round(rss1 / 2**20, 1),
             "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2),
-            "nodes": {}, "session": nodes[0].session.snapshot(),
+            "num_threads": int(threads), "nodes": {}, "session": nodes[0].session.snapshot(),
+            "model_calls": model_call_means(totals0, dict(model.totals)),
         }
         for node in nodes:
             c, b = node.counters.snapshot(), before[node.get_name()]
@@ -196,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--horizon", type=int, default=2, help="predictor horizon")
     p.add_argument("--size", type=int, nargs=2, default=[360, 640], metavar=("H", "W"),
                    help="camera image size of random pixels (a bag keeps its own)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="num_threads parameter: torch CPU threads of the process (0 = torch's default)")
     p.add_argument("--json", type=Path, help="write the report here")
     a = p.parse_args(argv)
     from doe_ros.resources import find_resource
@@ -213,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         model = make_model(a.config, Path(tmp)) if a.config else (a.model or resolve_model_path(""))
         report = run(model, a.duration, a.warmup, a.rate, a.history, a.horizon, tuple(a.size), frames, names,
-                     a.plan_reasoning == "true")
+                     a.plan_reasoning == "true", a.threads)
     text = json.dumps(report, indent=2)
     print(text)
     if a.json:

@@ -104,6 +104,21 @@ class KVCache:
         new[:, :, : self.length].copy_(buf[:, :, : self.length])
         return new
 
+    def copy_span(self, start: int, end: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Copies of every layer's K/V in slots [start, end), to put back later with `append_span`."""
+        if not 0 <= start <= end <= self.length:
+            raise ValueError(f"copy_span({start}, {end}) with {self.length} tokens held")
+        return [(k[:, :, start:end].clone(), v[:, :, start:end].clone()) for k, v in zip(self.keys, self.values)]
+
+    def append_span(self, span: list[tuple[torch.Tensor, torch.Tensor]]) -> None:
+        """Append K/V taken by `copy_span` (keys keep the RoPE positions they were computed at: append them
+        where the cache's position is the one they started at)."""
+        n = span[0][0].shape[2]
+        start = self.reserve(n)
+        for layer, (k, v) in enumerate(span):
+            self.write(layer, start, k, v)
+        self.advance(n)
+
     def trim_front(self, n: int) -> None:
         """Drop the oldest n tokens (sliding history window); `position` keeps counting."""
         if not 0 <= n <= self.length:

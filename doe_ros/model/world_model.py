@@ -73,12 +73,26 @@ class FrameEntry:
 
 
 @dataclass
+class TailStash:
+    """The frame `_drop_tail` last removed, with its cache slots: putting the same frame back at the same
+    place copies them instead of encoding it again. (A fast camera's in-between frames plan on a history
+    that skips the newest history frame, so every new history frame swaps it out and back in.)"""
+
+    prev_stamp: int          # the frame it followed
+    position: int            # absolute position of its first token (the previous frame's plan block)
+    plan_ids: list[int]      # that plan block (the ego motion it was written with)
+    entry: FrameEntry        # its prompt and image tokens
+    kv: list[tuple[torch.Tensor, torch.Tensor]]  # per layer: K/V of plan_ids + prompt + image
+
+
+@dataclass
 class ContextStream:
     """The KV-cached context of a camera stream: cache + per-frame token spans keyed by stamp_ns."""
 
     cache: KVCache
     frames: list[FrameEntry] = field(default_factory=list)
     bos_kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None  # BOS's un-rotated K/V per layer
+    stash: TailStash | None = None
 
     @property
     def stamps(self) -> list[int]:
@@ -97,6 +111,7 @@ class CallStats:
 
     task: str = ""
     frames_encoded: int = 0
+    frames_restored: int = 0  # frames put back from the tail stash (no VQ, no prefill)
     tokens_encoded: int = 0   # appended to the live context (images, plan blocks, BOS)
     tokens_reused: int = 0    # live-context tokens kept from earlier calls
     tokens_trimmed: int = 0   # dropped from the front (frames older than history_frames)
@@ -398,11 +413,20 @@ class DoeWorldModel:
         """Encode one new frame: the previous frame's plan block, then this frame's draw prompt + image."""
         st = self.stream
         b = self.builder
-        t0 = time.perf_counter()
-        codes = self._encode_image(frame.image)  # first: a failure here leaves the stream as it was
-        stats.vq_ms += _ms(t0)
-        entry = FrameEntry(int(frame.stamp_ns), codes, b.prompt_ids(b.draw_prompt(first=not st.frames)),
-                           b.image_block_ids(codes) + [self.layout.sep])
+        stash = st.stash
+        if stash is not None and stash.entry.stamp_ns == int(frame.stamp_ns) and st.frames \
+                and stash.prev_stamp == st.pending.stamp_ns and stash.position == st.cache.position:
+            st.stash = None  # the same frame at the same place: its codes are known (it is used up)
+        else:
+            stash = None  # kept: another frame goes here first, the stashed one may come back after it
+        if stash is not None:
+            entry = FrameEntry(stash.entry.stamp_ns, stash.entry.codes, stash.entry.prompt_ids, stash.entry.image_ids)
+        else:
+            t0 = time.perf_counter()
+            codes = self._encode_image(frame.image)  # first: a failure here leaves the stream as it was
+            stats.vq_ms += _ms(t0)
+            entry = FrameEntry(int(frame.stamp_ns), codes, b.prompt_ids(b.draw_prompt(first=not st.frames)),
+                               b.image_block_ids(codes) + [self.layout.sep])
         ids = entry.prompt_ids + entry.image_ids
         if not st.frames:
             st.cache.reset()
@@ -421,18 +445,35 @@ class DoeWorldModel:
                 first = prev.first_wp
             prev.plan_ids = b.prompt_ids(self.config.prompts.plan) + b.plan_block_ids(first)
             ids = prev.plan_ids + ids  # one prefill for the previous plan block and this image
-        feed(self.transformer, st.cache, ids)
+        if stash is not None and stash.plan_ids == prev.plan_ids:  # ... after the same ego motion
+            st.cache.append_span(stash.kv)
+            stats.frames_restored += 1
+            stats.tokens_reused += len(ids)
+        else:
+            feed(self.transformer, st.cache, ids)
+            stats.frames_encoded += 1
+            stats.tokens_encoded += len(ids)
         st.frames.append(entry)
-        stats.frames_encoded += 1
-        stats.tokens_encoded += len(ids)
 
     def _drop_tail(self, n_frames: int) -> None:
         """Keep only the first `n_frames` frames: truncate the cache back to the end of the last kept image
         (its plan block goes too: it was written with the dropped frame's ego motion)."""
         st = self.stream
         kept = st.frames[:n_frames]
-        last = kept[-1]
-        st.cache.truncate(1 + sum(f.length for f in kept) - len(last.plan_ids or []))  # 1: BOS
+        last, first_dropped = kept[-1], st.frames[n_frames]
+        cache = st.cache
+        end = 1 + sum(f.length for f in kept) - len(last.plan_ids or [])  # 1: BOS
+        position = cache.position - cache.length + end
+        old = st.stash
+        # One slot. A stashed frame stays while frames after the same predecessor replace each other at
+        # its place (in-between frames); it is the one that comes back. Else the dropped frame takes it.
+        if last.plan_ids is not None and not (old is not None and old.position == position
+                                              and old.prev_stamp == last.stamp_ns
+                                              and old.entry.stamp_ns != first_dropped.stamp_ns):
+            n = len(last.plan_ids) + len(first_dropped.prompt_ids) + len(first_dropped.image_ids)
+            st.stash = TailStash(last.stamp_ns, position, list(last.plan_ids), first_dropped,
+                                 cache.copy_span(end, end + n))
+        cache.truncate(end)
         last.plan_ids = None
         st.frames = kept
 

@@ -135,6 +135,11 @@ SESSION = [
         "plan through the description and the action in words (Doe-1's chain); false = straight from the image (several times faster)",
         read_only=True,
     ),
+    ParamSpec(
+        "num_threads", 0,
+        "intra-op CPU threads of the model, process-wide (0 = torch's default, one per core)",
+        (0, 256), read_only=True,
+    ),
 ]
 
 CAMERA = [

@@ -43,7 +43,9 @@ SHARE_WINDOW_S = 1.0
 MAX_ENTRIES = 16  # per-frame results kept for nodes lagging behind the newest frame
 ODOM_BUFFER = 4096  # odometry samples kept (40 s at 100 Hz)
 ODOM_MAX_GAP_S = 0.25  # farthest an odometry sample may be from a frame stamp to be used for it
-ODOM_WAIT_S = 0.2  # how long a frame waits for odometry at its stamp when odometry is flowing (a loaded
+ODOM_EXTRAPOLATE_S = 0.12  # a frame up to this much newer than the newest odometry sample takes its pose from
+# the last two samples' velocity, so a 10 Hz odometry never delays a 30 Hz camera frame
+ODOM_WAIT_S = 0.2  # how long a newer frame waits for odometry at its stamp when odometry is flowing (a loaded
 # machine can deliver the odometry of a frame tens of ms after its image)
 ODOM_ACTIVE_S = 2.0  # odometry counts as flowing when a sample arrived this recently (monotonic)
 DTYPES = {"auto": None, "float32": "float32", "bfloat16": "bfloat16", "float16": "float16"}
@@ -59,6 +61,7 @@ class SessionConfig:
     history_frames: int = 5
     history_period: float = 0.5
     plan_reasoning: bool = True         # plan via description + action in words (Doe-1), else from the image
+    num_threads: int = 0                # torch intra-op threads for the process (0: torch's default)
 
     @classmethod
     def from_params(cls, params: dict[str, Any]) -> SessionConfig:
@@ -131,7 +134,9 @@ class OdometryBuffer:
         return self._stamps[-1] if self._stamps else None
 
     def pose_at(self, stamp_ns: int) -> tuple[float, float, float] | None:
-        """Pose at `stamp_ns`, None when no sample is within ODOM_MAX_GAP_S on both sides (or one side)."""
+        """Pose at `stamp_ns`: interpolated between the samples around it; after the newest sample (by at
+        most ODOM_EXTRAPOLATE_S) extrapolated at the last two samples' velocity; else the nearest sample
+        within ODOM_MAX_GAP_S; None when there is none."""
         if not self._stamps:
             return None
         stamps = np.fromiter(self._stamps, dtype=np.int64, count=len(self._stamps))
@@ -147,6 +152,14 @@ class OdometryBuffer:
             (x0, y0, th0), (x1, y1, th1) = self._poses[i - 1], self._poses[i]
             dth = math.atan2(math.sin(th1 - th0), math.cos(th1 - th0))
             return x0 + a * (x1 - x0), y0 + a * (y1 - y0), th0 + a * dth
+        ahead = stamp_ns - int(stamps[-1])
+        if i == len(stamps) and len(stamps) >= 2 and ahead <= ODOM_EXTRAPOLATE_S * NS_PER_S:
+            t0, t1 = int(stamps[-2]), int(stamps[-1])
+            if t1 - t0 <= 2 * gap:
+                a = 1.0 + ahead / (t1 - t0)
+                (x0, y0, th0), (x1, y1, th1) = self._poses[-2], self._poses[-1]
+                dth = math.atan2(math.sin(th1 - th0), math.cos(th1 - th0))
+                return x0 + a * (x1 - x0), y0 + a * (y1 - y0), th0 + a * dth
         nearest = 0 if i == 0 else len(stamps) - 1
         return self._poses[nearest] if abs(int(stamps[nearest]) - stamp_ns) <= gap else None
 
@@ -191,6 +204,10 @@ class DriveSession:
 
     def __init__(self, config: SessionConfig):
         self.config = config
+        if config.num_threads > 0:
+            import torch
+
+            torch.set_num_threads(config.num_threads)
         self.model_path = resolve_model_path(config.model_path)
         self.model = load_model(self.model_path, config.device, config.dtype)
         self.model_name = self.model_path.name
@@ -448,7 +465,8 @@ class DriveSession:
     def _odom_motion(self, t0: int, t1: int) -> np.ndarray | None:
         """Odometry motion between two stamps; waits briefly for odometry at t1 when it is flowing."""
         latest = self._odom.latest_stamp
-        if latest is not None and latest < t1 and time.monotonic() - self._odom.last_arrival < ODOM_ACTIVE_S:
+        if latest is not None and latest < t1 - ODOM_EXTRAPOLATE_S * NS_PER_S \
+                and time.monotonic() - self._odom.last_arrival < ODOM_ACTIVE_S:
             deadline = time.monotonic() + ODOM_WAIT_S
             while (self._odom.latest_stamp or 0) < t1 and time.monotonic() < deadline:
                 self._state.wait(deadline - time.monotonic())

@@ -76,7 +76,7 @@ class RecipeConfig:
             return cls(scale="full", train_episodes=100, heldout_episodes=10,
                        vq=VQTrainConfig(steps=1500, batch_size=8, lr=5e-4, min_lr=5e-5, warmup_steps=50,
                                         dead_code_steps=100, log_every=25, save_every=500),
-                       lm=LMTrainConfig(steps=1800, global_batch=8, micro_batch=1,
+                       lm=LMTrainConfig(steps=3600, global_batch=8, micro_batch=1,
                                         optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=100),
                                         # context frames' plan blocks labelled too: obs -> plan on every
                                         # frame of every example, the planner's text-free path (paper eq. 6)

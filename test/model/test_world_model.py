@@ -171,6 +171,31 @@ def test_a_replaced_newest_frame_re_encodes_only_that_frame():
     assert a.stream.cache.length == len(a._live_ids())
 
 
+def test_a_history_frame_swapped_out_and_back_in_is_restored_not_re_encoded():
+    # 30 Hz camera, 2 Hz history: an in-between frame plans on a window without the newest history frame
+    # (f3), the next history frame (f4) brings f3 back: f3's cache slots are put back, only f4 is encoded
+    frames = make_frames(5, seed=6)
+    between = Frame(frames[4].image, frames[3].stamp_ns + 150_000_000, MOTION * 0.3)
+    a = DoeWorldModel.random_init(TINY, seed=0)
+    a.plan(frames[:4])
+    a.plan([*frames[:3], between])
+    assert a.last_stats.frames_encoded == 1 and a.last_stats.frames_restored == 0
+    a.plan(frames[:5])
+    s = a.last_stats
+    assert s.frames_restored == 1 and s.frames_encoded == 1
+    assert a.stream.stamps == [f.stamp_ns for f in frames[:5]]
+    assert a.stream.cache.length == len(a._live_ids())
+    b = DoeWorldModel.random_init(TINY, seed=0)
+    b.describe(frames[:5])
+    assert a._live_ids() == b._live_ids()
+    assert torch.allclose(a.next_token_logits(), b.next_token_logits(), atol=1e-4)
+    # another ego motion before the same frame: its slots do not match and it is encoded again
+    a.plan([*frames[:3], between])
+    moved = Frame(frames[3].image, frames[3].stamp_ns, MOTION * 2)
+    a.plan([*frames[:3], moved])
+    assert a.last_stats.frames_restored == 0 and a.last_stats.frames_encoded == 1
+
+
 def test_stream_uses_the_training_sequence_format(model):
     frames = make_frames(3, seed=5)
     model.reset()

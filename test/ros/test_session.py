@@ -171,6 +171,9 @@ def test_odometry_interpolation_and_relative_motion():
     x, y, yaw = buf.pose_at(NS // 20)
     assert (x, y, yaw) == pytest.approx((0.5, 0.0, 0.1))
     assert buf.pose_at(10 * NS) is None
+    # just after the newest sample: extrapolated at the last velocity (no waiting for the next sample)
+    assert buf.pose_at(NS // 10 + NS // 20) == pytest.approx((1.5, 0.0, 0.3))
+    assert buf.pose_at(NS // 10 + NS // 5) == pytest.approx((1.0, 0.0, 0.2))  # too far ahead: nearest sample
     np.testing.assert_allclose(relative_pose(np.array([1.0, 1.0, math.pi / 2]), np.array([1.0, 3.0, math.pi])), [2.0, 0.0, math.pi / 2], atol=1e-12)
 
 
