@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Sequence
 
 import torch
 
@@ -296,16 +296,22 @@ class Trace:
 
 
 @torch.inference_mode()
-def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, grammar: Grammar,
+def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor | None, grammar: Grammar,
              spec: SampleSpec = GREEDY, generator: torch.Generator | None = None, cfg_scale: float = 1.0,
-             feed_last: bool = True, trace: Trace | None = None) -> tuple[list[int], torch.Tensor | None]:
+             feed_last: bool = True, trace: Trace | None = None,
+             prefix: Sequence[int] = ()) -> tuple[list[int], torch.Tensor | None]:
     """Sample tokens under `grammar` from `logits` (the next-token logits of the cache's last position).
 
-    Every emitted token is fed into `cache` (the last one only if `feed_last`); returns (tokens, the
-    next-token logits after the last fed token, or None when it was not fed). `cfg_scale != 1` runs the
-    unconditional image branch while `grammar.guided` holds.
+    With a `prefix` (a prompt not yet in the cache) `logits` is unused and may be None: the prefix is fed
+    first. Every emitted token is fed into `cache`, except with `feed_last=False` the last sampled token
+    and the forced ones after it (the caller feeds them with what comes next). Forced tokens
+    (BOI and sizes, newlines, EOI, SEP, BOA) need no logits of their own, so they go in one forward pass
+    with whatever precedes them and the next sampled token's logits come from that pass. Returns (tokens,
+    the next-token logits after the last fed token, or None when it was not fed). `cfg_scale != 1` runs
+    the unconditional image branch for the image codes (from the last BOI, in its own cache).
     """
     out: list[int] = []
+    pending = list(prefix)  # emitted (or prompt) tokens not yet in the cache
     ucache = None
     ulogits = None
     use_cfg = cfg_scale != 1.0 and isinstance(grammar, ImageGrammar)
@@ -314,6 +320,18 @@ def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, gr
         if isinstance(allowed, int):
             tok = allowed
         else:
+            if pending:
+                logits = feed(model, cache, pending)
+            if use_cfg and grammar.guided:
+                if ucache is None:
+                    # BOI + size tokens are in: start the unconditional branch from them, in its own cache
+                    # sized for the whole block (rows of w codes + newline, EOI), so it never grows mid-image
+                    body = grammar.h * (grammar.w + 1) + 1
+                    ucache = model.new_cache(max_tokens=len(grammar.since_boi) + body, dtype=cache.dtype)
+                    ulogits = feed(model, ucache, grammar.since_boi)
+                elif pending:
+                    ulogits = feed(model, ucache, pending)
+            pending = []
             scores = logits
             if ulogits is not None and grammar.guided:
                 scores = guided_scores(logits.float(), ulogits.float(), cfg_scale)
@@ -324,21 +342,9 @@ def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, gr
         grammar.advance(tok)
         out.append(tok)
         if grammar.done and not feed_last:
-            return out, None
-        logits = model.step(tok, cache)[0]
-        if use_cfg:
-            in_body = grammar.stage == 3
-            if in_body and ucache is None:
-                # BOI + size tokens are in: start the unconditional branch from them, in its own cache
-                # sized for the whole block (rows of w codes + newline, EOI), so it never grows mid-image
-                body = grammar.h * (grammar.w + 1) + 1
-                ucache = model.new_cache(max_tokens=len(grammar.since_boi) + body, dtype=cache.dtype)
-                ulogits = feed(model, ucache, grammar.since_boi)
-            elif in_body:
-                ulogits = model.step(tok, ucache)[0]
-            else:  # before BOI's sizes or after EOI: no unconditional branch
-                ucache, ulogits = None, None
-    return out, logits
+            return out, None  # `pending` (from the last sampled token on) is left to the caller
+        pending.append(tok)
+    return out, feed(model, cache, pending)
 
 
 def generate_text(model, cache, logits, masks: VocabMasks, spec: SampleSpec, max_tokens: int,
@@ -351,10 +357,11 @@ def generate_text(model, cache, logits, masks: VocabMasks, spec: SampleSpec, max
 
 def generate_image(model, cache, logits, masks: VocabMasks, h: int, w: int, unit: int, spec: SampleSpec,
                    cfg_scale: float = 1.0, generator: torch.Generator | None = None,
-                   trace: Trace | None = None) -> tuple[list[int], torch.Tensor]:
-    """An image block `BOI .. EOI SEP` of h x w latent codes (fed into the cache); returns (ids, next logits)."""
+                   trace: Trace | None = None, prefix: Sequence[int] = ()) -> tuple[list[int], torch.Tensor]:
+    """An image block `BOI .. EOI SEP` of h x w latent codes (fed into the cache, after `prefix` if given);
+    returns (ids, next logits)."""
     grammar = ImageGrammar(masks, h, w, unit)
-    return generate(model, cache, logits, grammar, spec, generator, cfg_scale, trace=trace)
+    return generate(model, cache, logits, grammar, spec, generator, cfg_scale, trace=trace, prefix=prefix)
 
 
 def image_block_codes(ids: list[int], layout: "VocabLayout", unit: int = 1) -> torch.Tensor:
@@ -374,10 +381,11 @@ def image_block_codes(ids: list[int], layout: "VocabLayout", unit: int = 1) -> t
 
 @torch.inference_mode()
 def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, masks: VocabMasks,
-                mask_ids: list[int], value_mean: bool = False) -> list[int]:
-    """Waypoint 1 under `PlanGrammar`, then `[EOA] + mask_ids + [SEP]` in one forward pass.
+                mask_ids: list[int], value_mean: bool = False, prefix: Sequence[int] = ()) -> list[int]:
+    """Waypoint 1 under `PlanGrammar` (after `prefix`, a plan prompt not yet fed, if given), then
+    `[yaw, EOA] + mask_ids + [SEP]` in one forward pass (yaw is the last sampled token of waypoint 1).
 
-    The logits at chunk positions 0 .. len(mask_ids)-1 (EOA and all masks but the last; the reference's
+    The logits at EOA and all masks but the last (the reference's
     `logits[-27:-2]`) predict the real tokens the masks stand for; each slot is restricted to its bin
     range (BOA/EOA slots are written as anchors). Every bin is the argmax, or with `value_mean` the bin
     nearest the nucleus mean (`nucleus_mean_id`). Returns 5 * p ids `[BOA x y yaw EOA] x p`; the cache
@@ -385,10 +393,12 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
     """
     lay = masks.layout
     pick = nucleus_mean_id if value_mean else (lambda s: int(s.argmax()))
-    wp1, _ = generate(model, cache, logits, PlanGrammar(masks), SampleSpec(value_mean=value_mean), feed_last=False)
-    chunk = [wp1[-1], *mask_ids, lay.sep]
+    wp1, _ = generate(model, cache, logits, PlanGrammar(masks), SampleSpec(value_mean=value_mean), feed_last=False,
+                      prefix=prefix)
+    # yaw and EOA of waypoint 1 are not in the cache yet: they go in the same pass as the masks
+    chunk = [*wp1[-2:], *mask_ids, lay.sep]
     x = torch.tensor([chunk], dtype=torch.long, device=model.lm_head.weight.device)
-    out = model(x, cache)[0].float()
+    out = model(x, cache)[0, 1:].float()  # from EOA on: out[j] follows chunk token j + 1
     ids = list(wp1)
     slot_masks = (None, masks.xy, masks.xy, masks.yaw, None)
     for j in range(len(mask_ids)):

@@ -317,10 +317,10 @@ class DoeWorldModel:
                 ids = (b.prompt_ids(self.config.prompts.plan) + b.plan_block_ids(motion)
                        + b.prompt_ids(b.draw_prompt(False)))
                 stats.tokens_prompt += len(ids)
-                logits = feed(self.transformer, cache, ids)
-                block, _ = generate_image(self.transformer, cache, logits, self.masks, h_w[0], h_w[1],
+                block, _ = generate_image(self.transformer, cache, None, self.masks, h_w[0], h_w[1],
                                           self.config.size_token_unit,
-                                          SampleSpec(s.image_temperature, s.image_top_k), s.cfg_scale, gen)
+                                          SampleSpec(s.image_temperature, s.image_top_k), s.cfg_scale, gen,
+                                          prefix=ids)
                 stats.tokens_generated += len(block)
                 codes = image_block_codes(block, self.layout, self.config.size_token_unit)
                 images.append(self._decode_image(codes))
@@ -571,9 +571,10 @@ class DoeWorldModel:
 
     def _plan_block(self, stats: CallStats) -> np.ndarray:
         """Feed the plan prompt at the cache tip and decode one plan block -> (p, 3) encoded waypoints."""
-        logits = self._feed_task(self.builder.prompt_ids(self.config.prompts.plan), stats)
-        ids = decode_plan(self.transformer, self.stream.cache, logits, self.masks, self.builder.mask_ids(),
-                          value_mean=self.config.sampling.plan_value_mean)
+        prompt = self.builder.prompt_ids(self.config.prompts.plan)
+        stats.tokens_prompt += len(prompt)
+        ids = decode_plan(self.transformer, self.stream.cache, None, self.masks, self.builder.mask_ids(),
+                          value_mean=self.config.sampling.plan_value_mean, prefix=prompt)
         stats.tokens_generated += len(ids)
         return self.action.decode_plan(ids)
 

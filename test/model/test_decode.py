@@ -64,6 +64,27 @@ def test_image_blocks_are_well_formed(model, masks, cfg_scale):
         assert codes.shape == (H, W) and int(codes.max()) < LAY.n_image_codes
 
 
+def test_forced_tokens_share_a_forward_pass_and_guidance_reads_the_right_logits(model, masks):
+    # Forced tokens (BOI, sizes, newlines, EOI) are fed together with the tokens before them; the scores
+    # of every sampled code must still be CFG over the conditional logits after the whole sequence so far
+    # and the unconditional logits after BOI.. (one uncached forward pass each, as the reference).
+    cache, _, ctx = _context(model, 4)
+    prompt = [LAY.text_start + 5, LAY.text_start + 9, LAY.sep]
+    trace = Trace([], [])
+    block, _ = generate_image(model, cache, None, masks, H, W, 1, SampleSpec(1.0, 0), 3.0,
+                              torch.Generator().manual_seed(0), trace=trace, prefix=prompt)
+    _check_block(block, H, W)
+    assert cache.length == len(ctx) + len(prompt) + len(block)
+    with torch.no_grad():
+        cond = model(torch.tensor([ctx + prompt + block]))[0]
+        uncond = model(torch.tensor([block]))[0]
+    sampled = [j for j, t in enumerate(block) if LAY.is_image_code(torch.tensor(t))]
+    assert len(trace.scores) == len(sampled) == H * W
+    for step, j in enumerate(sampled):
+        want = guided_scores(cond[len(ctx) + len(prompt) + j - 1], uncond[j - 1], 3.0)
+        torch.testing.assert_close(trace.scores[step], want, atol=1e-4, rtol=1e-4)
+
+
 def test_sampled_image_size_follows_size_tokens(model, masks):
     cache, logits, _ = _context(model, 3)
     grammar = ImageGrammar(masks)  # h, w not given: the model picks the size tokens
@@ -98,6 +119,18 @@ def test_plan_decodes_to_p_waypoints_and_reads_the_right_logits(model, masks):
     assert ids[1] == int(out[n].masked_fill(~masks.xy, -1e9).argmax())
     assert ids[2] == int(out[n + 1].masked_fill(~masks.xy, -1e9).argmax())
     assert ids[3] == int(out[n + 2].masked_fill(~masks.yaw, -1e9).argmax())
+
+
+def test_plan_after_a_prefix_equals_the_plan_after_feeding_it(model, masks):
+    act = ActionTokenizer(CFG.action, LAY)
+    mask_ids = act.mask_ids(CFG.horizon - 1)
+    prompt = [LAY.text_start + 3, LAY.text_start + 7, LAY.sep]
+    cache, _, _ = _context(model, 2)
+    fed = decode_plan(model, cache, feed(model, cache, prompt), masks, mask_ids, value_mean=True)
+    after_fed = cache.length
+    cache, _, _ = _context(model, 2)
+    assert decode_plan(model, cache, None, masks, mask_ids, value_mean=True, prefix=prompt) == fed
+    assert cache.length == after_fed
 
 
 def test_text_stops_at_sep_and_has_no_image_or_action_ids(model, masks):
