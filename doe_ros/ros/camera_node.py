@@ -1,9 +1,11 @@
 """What perception, planner and predictor share: camera + odometry inputs, latest-frame slot, diagnostics.
 
 The camera callbacks only store the newest message in a one-element slot (an unprocessed message that is
-overwritten counts as dropped) and wake the inference callback, which runs in its own
-MutuallyExclusiveCallbackGroup: on a MultiThreadedExecutor a slow model drops frames and never queues
-them, while odometry, questions and diagnostics keep flowing. Subclasses convert the session's results
+overwritten counts as dropped) and wake the node's inference worker: a slow model drops frames and never
+queues them, while odometry, questions and diagnostics keep flowing. The worker is a plain thread, not an
+executor callback: rclpy's MultiThreadedExecutor busy-loops (holding the GIL) while a ready entity waits
+for its busy callback group, which starved the model of the interpreter (measured: a 200-token prefill
+took 620 ms instead of 45 ms, and the camera harness in the same process fell from 30 to 8 Hz). Subclasses convert the session's results
 into messages in `process()`.
 """
 
@@ -11,6 +13,8 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
+from collections.abc import Callable
 from abc import ABCMeta, abstractmethod
 from typing import Any
 
@@ -107,11 +111,12 @@ class CameraNode(Node, metaclass=ABCMeta):
         self._slot = LatestSlot()
         self._warn = ThrottledLog()
         self._last_stamp_ns: int | None = None
-        self._busy = threading.Lock()
         self._closing = False
+        self._wake = threading.Event()  # a frame or a job arrived
+        self._stop = threading.Event()
+        self._jobs: deque[Callable[[], None]] = deque()  # e.g. questions: run by the worker before frames
         self._reported = {"errors": 0, "rejected": 0}
 
-        self.inference_group = MutuallyExclusiveCallbackGroup()
         input_group = MutuallyExclusiveCallbackGroup()
         self.create_outputs()
         image_topic = self.get_parameter("image_topic").value
@@ -121,11 +126,8 @@ class CameraNode(Node, metaclass=ABCMeta):
         self.create_subscription(CompressedImage, compressed_topic, self._on_compressed, CAMERA_QOS, callback_group=input_group)
         self.create_subscription(Odometry, self.get_parameter("odom_topic").value, self._on_odom, ODOM_QOS, callback_group=input_group)
         max_rate = float(self.get_parameter("max_rate").value)
-        if max_rate > 0:
-            self._wake = None
-            self.create_timer(1.0 / max_rate, self._infer, callback_group=self.inference_group)
-        else:
-            self._wake = self.create_guard_condition(self._infer, callback_group=self.inference_group)
+        self._period = 1.0 / max_rate if max_rate > 0 else 0.0
+        self._worker = threading.Thread(target=self._work, name=f"{self.get_name()}_inference", daemon=True)
         self.diagnostics = DiagnosticsUpdater(
             self,
             hardware_id=f"{self.session.model_name}@{self.session.device}",
@@ -133,6 +135,7 @@ class CameraNode(Node, metaclass=ABCMeta):
             callback_group=MutuallyExclusiveCallbackGroup(),
         )
         self.diagnostics.add(self.TASK, self._report)
+        self._worker.start()
         self.get_logger().info(
             f"ready: model {self.session.model_name!r} on {self.session.device}, camera "
             f"{self.resolve_topic_name(image_topic)} (+{COMPRESSED_SUFFIX})"
@@ -161,18 +164,31 @@ class CameraNode(Node, metaclass=ABCMeta):
         self.counters.bump("received")
         if self._slot.put((msg, convert, received)):
             self.counters.bump("dropped")
-        if self._wake is not None:
-            self._wake.trigger()
+        self._wake.set()
 
     def _on_odom(self, msg: Odometry) -> None:
         self.session.add_odometry(*odometry_pose(msg))
 
-    def _infer(self) -> None:
-        with self._busy:  # destroy_node waits for an inference in flight
+    def submit(self, job: Callable[[], None]) -> None:
+        """Run `job` on the inference worker (before the next frame); for model work from other callbacks."""
+        self._jobs.append(job)
+        self._wake.set()
+
+    def _work(self) -> None:
+        """The inference worker: jobs first, then the newest frame; at most `max_rate` frames a second."""
+        next_start = 0.0
+        while not self._closing:
+            self._wake.wait()
+            self._wake.clear()
+            while self._jobs and not self._closing:
+                self._jobs.popleft()()
             if self._closing:
-                return
+                break
+            if self._period and self._stop.wait(max(0.0, next_start - time.monotonic())):
+                break  # closing while pacing
             item = self._slot.take()
             if item is not None:
+                next_start = time.monotonic() + self._period
                 self._run(*item)
 
     def _run(self, msg: Any, convert: Any, received: float) -> None:
@@ -259,9 +275,12 @@ class CameraNode(Node, metaclass=ABCMeta):
     def destroy_node(self) -> None:
         """Wait for an inference in flight, release the session (the last node frees the model), destroy."""
         self._closing = True
-        busy = getattr(self, "_busy", None)
-        if busy is not None and busy.acquire(timeout=SHUTDOWN_WAIT_S):
-            busy.release()
+        if hasattr(self, "_stop"):
+            self._stop.set()
+            self._wake.set()
+        worker = getattr(self, "_worker", None)
+        if worker is not None and worker.is_alive() and worker is not threading.current_thread():
+            worker.join(SHUTDOWN_WAIT_S)
         if self.session is not None:
             self.session.release()
             self.session = None

@@ -23,11 +23,10 @@ class PerceptionNode(CameraNode):
         super().__init__("perception", params.PERCEPTION, **kwargs)
 
     def create_outputs(self) -> None:
-        """Description and answer publishers; the question subscription shares the inference group."""
+        """Description and answer publishers; questions are answered on the inference worker."""
         self._description_pub = self.create_publisher(String, self.get_parameter("description_topic").value, OUTPUT_QOS)
         self._answer_pub = self.create_publisher(String, self.get_parameter("answer_topic").value, OUTPUT_QOS)
-        self.create_subscription(String, self.get_parameter("question_topic").value, self._on_question,
-                                 OUTPUT_QOS, callback_group=self.inference_group)
+        self.create_subscription(String, self.get_parameter("question_topic").value, self._on_question, OUTPUT_QOS)
 
     def process(self, key: int, header: Header) -> bool:
         """Publish the frame's description."""
@@ -39,6 +38,9 @@ class PerceptionNode(CameraNode):
         if not question:
             self.get_logger().warning("ignored an empty question")
             return
+        self.submit(lambda: self._answer(question))
+
+    def _answer(self, question: str) -> None:
         try:
             answer = self.session.answer(question)
         except UserError as err:  # no frame yet: say so instead of leaving the asker waiting

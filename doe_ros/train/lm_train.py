@@ -217,7 +217,10 @@ def build_model(cfg: LMTrainConfig, ds, vq_dir: str | Path | None, resume: Path 
     if resume is not None:
         model = DoeWorldModel.from_pretrained(resume, device="cpu")
         vq = VQGAN.from_pretrained(vq_dir) if vq_dir is not None else model.vq
-        check_architecture(cfg.doe_config(vq), model.config, resume)
+        expected = cfg.doe_config(vq)
+        check_architecture(expected, model.config, resume)
+        # decoding settings are not trained: the run's preset wins over what the checkpoint was saved with
+        model.config = model.config.with_changes(sampling=expected.sampling)
     else:
         if vq_dir is None:
             raise UserError("lm: a fresh run needs --vq (a folder written by `doe-ros train vq`)")

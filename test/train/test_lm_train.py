@@ -71,11 +71,17 @@ def test_resume_continues_bit_for_bit(shards, vq_dir, tmp_path):
     first.train_step(0)
     first.train_step(1)
     ckpt = save_checkpoint(tmp_path / "b", first.model, first.opt, 2, cfg, env)
+    # a checkpoint saved with other decoding settings: the run's preset ones win (they are not trained)
+    saved = json.loads((ckpt / "config.json").read_text())
+    preset = first.model.config.sampling
+    saved["doe"]["sampling"].update(plan_value_mean=not preset.plan_value_mean, describe_top_k=7)
+    (ckpt / "config.json").write_text(json.dumps(saved))
     resumed = train_lm(cfg, shards["train"], tmp_path / "b", resume=tmp_path / "b", env=env)
     a, b = load_file(straight / "model.safetensors"), load_file(resumed / "model.safetensors")
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert ckpt.name == "checkpoint-000002"
+    assert DoeWorldModel.from_pretrained(resumed).config.sampling == preset
 
     with pytest.raises(UserError, match=r"transformer\.hidden_size is 64 there.*expects 32"):
         Trainer(_cfg(transformer={"hidden_size": 32}), shards["train"], tmp_path / "c", resume=ckpt, env=env)
