@@ -1,7 +1,8 @@
 """Benchmark the live nodes: `.venv/bin/python bench/bench_nodes.py --duration 60 --json out/bench_nodes.json`.
 
 Runs `--nodes` (default perception, planner and predictor, like `bringup`, one shared model) in one
-process against a 30 Hz camera with 10 Hz odometry for `--duration` seconds after a warm-up, and reports
+process against a 30 Hz camera with 10 Hz odometry (published from a second process, as a camera driver
+would) for `--duration` seconds after a warm-up, and reports
 per node the latency (image receipt -> publish) p50/p95, frames received/processed/dropped, the session's
 shared-work counters, and the process RSS after warm-up and at the end. The camera repeats the frames
 of a bundled bag (`--bag`; random pixels with `--bag ''`). `--model ''` (default) is the shipped
@@ -30,34 +31,62 @@ def rss_bytes() -> int:
 
 
 class SyntheticCamera:
-    """Publishes rgb8 frames at `rate` Hz and odometry at 10 Hz from a thread, on a simulated clock."""
+    """Publishes rgb8 frames at `rate` Hz and odometry at 10 Hz on a simulated clock, from its own process
+    (a camera driver is another process on a vehicle: in the nodes' process it would compete for their GIL).
+    """
 
-    def __init__(self, node, rate: float, hw: tuple[int, int], frames: list[np.ndarray] | None = None):
-        from nav_msgs.msg import Odometry
-        from sensor_msgs.msg import Image
+    def __init__(self, rate: float, hw: tuple[int, int], frames: list[np.ndarray] | None, subscribers: int):
+        import multiprocessing as mp
 
-        from doe_ros.ros.camera_node import CAMERA_QOS, OUTPUT_QOS
-
-        self.rate = rate
-        self.image_pub = node.create_publisher(Image, "/camera/front/image_raw", CAMERA_QOS)
-        self.odom_pub = node.create_publisher(Odometry, "/odom", OUTPUT_QOS)
         rng = np.random.default_rng(0)
-        self.frames = frames or [rng.integers(0, 256, (*hw, 3), dtype=np.uint8) for _ in range(16)]
-        self.published = 0
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
+        frames = frames or [rng.integers(0, 256, (*hw, 3), dtype=np.uint8) for _ in range(16)]
+        self.image_hw = list(frames[0].shape[:2])
+        ctx = mp.get_context("spawn")
+        self.ready, self.go, self.stop = ctx.Event(), ctx.Event(), ctx.Event()
+        self._published = ctx.Value("l", 0)
+        self.process = ctx.Process(target=_camera_main, daemon=True,
+                                   args=(rate, frames, subscribers, self.ready, self.go, self.stop, self._published))
 
-    def _run(self) -> None:
-        from nav_msgs.msg import Odometry
+    @property
+    def published(self) -> int:
+        """Images published so far."""
+        return int(self._published.value)
 
-        from doe_ros.ros.convert import ns_to_time
-        from doe_ros.ros.image_conv import rgb_to_image
+    def close(self) -> None:
+        self.stop.set()
+        self.go.set()
+        self.process.join(10)
+        if self.process.is_alive():
+            self.process.kill()
 
+
+def _camera_main(rate, frames, subscribers, ready, go, stop, published) -> None:
+    """The camera process: wait until `subscribers` nodes subscribed (`ready`), start on `go`, publish."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.context import Context
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image
+
+    from doe_ros.ros.camera_node import CAMERA_QOS, OUTPUT_QOS
+    from doe_ros.ros.convert import ns_to_time
+    from doe_ros.ros.image_conv import rgb_to_image
+
+    context = Context()
+    rclpy.init(context=context)
+    node = Node("bench_camera", context=context)
+    image_pub = node.create_publisher(Image, "/camera/front/image_raw", CAMERA_QOS)
+    odom_pub = node.create_publisher(Odometry, "/odom", OUTPUT_QOS)
+    try:
+        while image_pub.get_subscription_count() < subscribers and not stop.is_set():
+            time.sleep(0.05)
+        ready.set()
+        go.wait()
         start = time.monotonic()
         i = 0
-        per_odom = max(1, round(self.rate / 10.0))
-        while not self.stop.is_set():
-            stamp = 1000 * NS + int(i * NS / self.rate)
+        per_odom = max(1, round(rate / 10.0))
+        while not stop.is_set():
+            stamp = 1000 * NS + int(i * NS / rate)
             if i % per_odom == 0:
                 odom = Odometry()
                 odom.header.stamp = ns_to_time(stamp)
@@ -65,11 +94,14 @@ class SyntheticCamera:
                 odom.child_frame_id = "base_link"
                 odom.pose.pose.position.x = float(5.0 * (stamp - 1000 * NS) / NS)
                 odom.pose.pose.orientation.w = 1.0
-                self.odom_pub.publish(odom)
-            self.image_pub.publish(rgb_to_image(self.frames[i % len(self.frames)], ns_to_time(stamp), "camera_front"))
-            self.published += 1
+                odom_pub.publish(odom)
+            image_pub.publish(rgb_to_image(frames[i % len(frames)], ns_to_time(stamp), "camera_front"))
+            published.value += 1
             i += 1
-            self.stop.wait(max(0.0, start + i / self.rate - time.monotonic()))
+            stop.wait(max(0.0, start + i / rate - time.monotonic()))
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
 
 
 def make_model(config_name: str, folder: Path) -> Path:
@@ -108,7 +140,6 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-    from rclpy.node import Node
     from rclpy.parameter import Parameter
 
     from doe_ros.ros.bringup import NODE_CLASSES, create_nodes, executor_threads
@@ -116,10 +147,9 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
     context = Context()
     rclpy.init(context=context)
     classes = tuple(c for name, c in zip(NODE_NAMES, NODE_CLASSES) if name in node_names)  # bringup's order
-    executor = MultiThreadedExecutor(num_threads=executor_threads(len(classes)) + 1, context=context)
+    executor = MultiThreadedExecutor(num_threads=executor_threads(len(classes)), context=context)
     nodes = []
-    harness = Node("bench_camera", context=context)
-    executor.add_node(harness)
+    camera = None
 
     def spin() -> None:
         try:
@@ -139,10 +169,11 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         for node in nodes:
             executor.add_node(node)
         spin_thread.start()
-        camera = SyntheticCamera(harness, rate, hw, frames)
-        while camera.image_pub.get_subscription_count() < len(nodes):
-            wait.wait(0.05)
-        camera.thread.start()
+        camera = SyntheticCamera(rate, hw, frames, len(nodes))
+        camera.process.start()
+        if not camera.ready.wait(60):
+            raise RuntimeError("the camera process did not see the nodes' subscriptions within 60 s")
+        camera.go.set()
         while not all(n.counters.snapshot()["processed"] >= history for n in nodes):
             wait.wait(0.1)  # warm-up: the history is full and every code path ran
         wait.wait(warmup)
@@ -158,11 +189,10 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         rss1 = rss_bytes()
         elapsed = time.monotonic() - t0
         published = camera.published - published0
-        camera.stop.set()
-        camera.thread.join(5)
+        camera.close()
         report = {
             "model": str(model), "model_load_s": round(load_s, 2), "duration_s": round(elapsed, 1),
-            "camera_hz": rate, "image_hw": list(camera.frames[0].shape[:2]),
+            "camera_hz": rate, "image_hw": camera.image_hw,
             "camera_source": "bag" if frames else "random pixels", "plan_reasoning": plan_reasoning,
             "history_frames": nodes[0].session.history_frames,
             "predictor_horizon": horizon, "published_frames": published,
@@ -189,7 +219,8 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             spin_thread.join(5)
         for node in nodes:
             node.destroy_node()
-        harness.destroy_node()
+        if camera is not None:
+            camera.close()
         rclpy.try_shutdown(context=context)
 
 
