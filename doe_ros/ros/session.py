@@ -148,20 +148,20 @@ class OdometryBuffer:
             t0, t1 = stamps[i - 1], stamps[i]
             if t1 - t0 > 2 * gap:
                 return None
-            a = (stamp_ns - t0) / (t1 - t0)
-            (x0, y0, th0), (x1, y1, th1) = self._poses[i - 1], self._poses[i]
-            dth = math.atan2(math.sin(th1 - th0), math.cos(th1 - th0))
-            return x0 + a * (x1 - x0), y0 + a * (y1 - y0), th0 + a * dth
-        ahead = stamp_ns - int(stamps[-1])
-        if i == len(stamps) and len(stamps) >= 2 and ahead <= ODOM_EXTRAPOLATE_S * NS_PER_S:
-            t0, t1 = int(stamps[-2]), int(stamps[-1])
+            return self._blend(i, (stamp_ns - t0) / (t1 - t0))
+        n = len(stamps)
+        if i == n >= 2 and stamp_ns - stamps[-1] <= ODOM_EXTRAPOLATE_S * NS_PER_S:
+            t0, t1 = stamps[-2], stamps[-1]
             if t1 - t0 <= 2 * gap:
-                a = 1.0 + ahead / (t1 - t0)
-                (x0, y0, th0), (x1, y1, th1) = self._poses[-2], self._poses[-1]
-                dth = math.atan2(math.sin(th1 - th0), math.cos(th1 - th0))
-                return x0 + a * (x1 - x0), y0 + a * (y1 - y0), th0 + a * dth
-        nearest = 0 if i == 0 else len(stamps) - 1
+                return self._blend(n - 1, (stamp_ns - t0) / (t1 - t0))  # > 1: beyond the newest sample
+        nearest = 0 if i == 0 else n - 1
         return self._poses[nearest] if abs(int(stamps[nearest]) - stamp_ns) <= gap else None
+
+    def _blend(self, j: int, a: float) -> tuple[float, float, float]:
+        """Pose a of the way from sample j-1 to sample j (a > 1 extrapolates), yaw along the short way."""
+        (x0, y0, th0), (x1, y1, th1) = self._poses[j - 1], self._poses[j]
+        dth = math.atan2(math.sin(th1 - th0), math.cos(th1 - th0))
+        return x0 + a * (x1 - x0), y0 + a * (y1 - y0), th0 + a * dth
 
 
 @dataclass
