@@ -5,8 +5,8 @@ overwritten counts as dropped) and wake the node's inference worker: a slow mode
 queues them, while odometry, questions and diagnostics keep flowing. The worker is a plain thread, not an
 executor callback: rclpy's MultiThreadedExecutor busy-loops (holding the GIL) while a ready entity waits
 for its busy callback group, which starved the model of the interpreter (measured: a 200-token prefill
-took 620 ms instead of 45 ms, and the camera harness in the same process fell from 30 to 8 Hz). Subclasses convert the session's results
-into messages in `process()`.
+took 620 ms instead of 45 ms, and the camera harness in the same process fell from 30 to 8 Hz).
+Subclasses convert the session's results into messages in `process()`.
 """
 
 from __future__ import annotations
@@ -111,9 +111,8 @@ class CameraNode(Node, metaclass=ABCMeta):
         self._slot = LatestSlot()
         self._warn = ThrottledLog()
         self._last_stamp_ns: int | None = None
-        self._closing = False
         self._wake = threading.Event()  # a frame or a job arrived
-        self._stop = threading.Event()
+        self._stop = threading.Event()  # destroy_node: the worker finishes what it runs and exits
         self._jobs: deque[Callable[[], None]] = deque()  # e.g. questions: run by the worker before frames
         self._reported = {"errors": 0, "rejected": 0}
 
@@ -177,12 +176,16 @@ class CameraNode(Node, metaclass=ABCMeta):
     def _work(self) -> None:
         """The inference worker: jobs first, then the newest frame; at most `max_rate` frames a second."""
         next_start = 0.0
-        while not self._closing:
+        while not self._stop.is_set():
             self._wake.wait()
             self._wake.clear()
-            while self._jobs and not self._closing:
-                self._jobs.popleft()()
-            if self._closing:
+            while self._jobs and not self._stop.is_set():
+                job = self._jobs.popleft()
+                try:
+                    job()
+                except Exception as err:  # like a failed frame: counted and reported, the worker lives on
+                    self._failed(err)
+            if self._stop.is_set():
                 break
             if self._period and self._stop.wait(max(0.0, next_start - time.monotonic())):
                 break  # closing while pacing
@@ -216,8 +219,7 @@ class CameraNode(Node, metaclass=ABCMeta):
             with self.session.working_on(key):
                 published = self.process(key, header)
         except Exception as err:  # a model failure must not kill the node; it is counted and reported
-            self.counters.fail("errors", f"{type(err).__name__}: {err}")
-            self._warn(self.get_logger().error, f"error:{type(err).__name__}", f"{self.TASK} failed: {type(err).__name__}: {err}")
+            self._failed(err)
             return
         self._last_stamp_ns = key
         if published:
@@ -225,6 +227,11 @@ class CameraNode(Node, metaclass=ABCMeta):
             self.counters.bump("processed")
         else:
             self.counters.bump("skipped")
+
+    def _failed(self, err: Exception) -> None:
+        """A model failure: counted for /diagnostics and logged (throttled per kind); the node lives on."""
+        self.counters.fail("errors", f"{type(err).__name__}: {err}")
+        self._warn(self.get_logger().error, f"error:{type(err).__name__}", f"{self.TASK} failed: {type(err).__name__}: {err}")
 
     def _check_stamp(self, stamp_ns: int) -> int:
         last = self._last_stamp_ns
@@ -274,7 +281,6 @@ class CameraNode(Node, metaclass=ABCMeta):
 
     def destroy_node(self) -> None:
         """Wait for an inference in flight, release the session (the last node frees the model), destroy."""
-        self._closing = True
         if hasattr(self, "_stop"):
             self._stop.set()
             self._wake.set()
