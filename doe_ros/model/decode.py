@@ -392,9 +392,8 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
     ends up holding the whole plan block including SEP.
     """
     lay = masks.layout
-    pick = nucleus_mean_id if value_mean else (lambda s: int(s.argmax()))
-    wp1, _ = generate(model, cache, logits, PlanGrammar(masks), SampleSpec(value_mean=value_mean), feed_last=False,
-                      prefix=prefix)
+    spec = SampleSpec(value_mean=value_mean)
+    wp1, _ = generate(model, cache, logits, PlanGrammar(masks), spec, feed_last=False, prefix=prefix)
     # yaw and EOA of waypoint 1 are not in the cache yet: they go in the same pass as the masks
     chunk = [*wp1[-2:], *mask_ids, lay.sep]
     x = torch.tensor([chunk], dtype=torch.long, device=model.lm_head.weight.device)
@@ -408,5 +407,5 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
         elif slot == TOKENS_PER_WAYPOINT - 1:
             ids.append(lay.eoa)
         else:
-            ids.append(pick(out[j].masked_fill(~slot_masks[slot], float("-inf"))))
+            ids.append(sample(out[j], slot_masks[slot], spec, None))
     return ids
