@@ -104,6 +104,16 @@ class ContextStream:
         """The latest frame (its plan block waits for the next frame's ego_motion)."""
         return self.frames[-1] if self.frames else None
 
+    def take_stash(self, stamp_ns: int) -> TailStash | None:
+        """The stash if it holds frame `stamp_ns` for exactly the cache's tip (used up); else None (kept:
+        another frame goes here first, the stashed one may come back after it)."""
+        stash = self.stash
+        if stash is None or stash.entry.stamp_ns != stamp_ns or not self.frames \
+                or stash.prev_stamp != self.pending.stamp_ns or stash.position != self.cache.position:
+            return None
+        self.stash = None
+        return stash
+
 
 @dataclass
 class CallStats:
@@ -413,13 +423,8 @@ class DoeWorldModel:
         """Encode one new frame: the previous frame's plan block, then this frame's draw prompt + image."""
         st = self.stream
         b = self.builder
-        stash = st.stash
-        if stash is not None and stash.entry.stamp_ns == int(frame.stamp_ns) and st.frames \
-                and stash.prev_stamp == st.pending.stamp_ns and stash.position == st.cache.position:
-            st.stash = None  # the same frame at the same place: its codes are known (it is used up)
-        else:
-            stash = None  # kept: another frame goes here first, the stashed one may come back after it
-        if stash is not None:
+        stash = st.take_stash(int(frame.stamp_ns))
+        if stash is not None:  # the same frame at the same place: its codes are known
             entry = FrameEntry(stash.entry.stamp_ns, stash.entry.codes, stash.entry.prompt_ids, stash.entry.image_ids)
         else:
             t0 = time.perf_counter()
