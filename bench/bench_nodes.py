@@ -135,7 +135,7 @@ def model_call_means(before: dict, after: dict) -> dict:
 
 def run(model: Path, duration: float, warmup: float, rate: float, history: int, horizon: int,
         hw: tuple[int, int], frames: list[np.ndarray] | None = None, node_names: tuple[str, ...] = NODE_NAMES,
-        plan_reasoning: bool = True, threads: int = 1) -> dict:
+        plan_reasoning: bool = True, threads: int = 1, prefill_dtype: str = "auto") -> dict:
     """The benchmark itself; returns the JSON report."""
     import rclpy
     from rclpy.context import Context
@@ -164,7 +164,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         nodes = create_nodes(context=context, classes=classes, parameter_overrides=[
             Parameter("model_path", value=str(model)), Parameter("history_frames", value=int(history)),
             Parameter("horizon", value=int(horizon)), Parameter("plan_reasoning", value=bool(plan_reasoning)),
-            Parameter("num_threads", value=int(threads))])
+            Parameter("num_threads", value=int(threads)), Parameter("prefill_dtype", value=prefill_dtype)])
         load_s = time.monotonic() - t_load
         for node in nodes:
             executor.add_node(node)
@@ -191,14 +191,14 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         published = camera.published - published0
         camera.close()
         report = {
-            "model": str(model), "model_load_s": round(load_s, 2), "duration_s": round(elapsed, 1),
+            "model": nodes[0].session.model_name, "model_load_s": round(load_s, 2), "duration_s": round(elapsed, 1),
             "camera_hz": rate, "image_hw": camera.image_hw,
             "camera_source": "bag" if frames else "random pixels", "plan_reasoning": plan_reasoning,
             "history_frames": nodes[0].session.history_frames,
             "predictor_horizon": horizon, "published_frames": published,
             "rss_mib_after_warmup": round(rss0 / 2**20, 1), "rss_mib_end": round(rss1 / 2**20, 1),
             "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2),
-            "num_threads": int(threads), "nodes": {}, "session": nodes[0].session.snapshot(),
+            "num_threads": int(threads), "prefill_dtype": prefill_dtype, "nodes": {}, "session": nodes[0].session.snapshot(),
             "model_calls": model_call_means(totals0, dict(model.totals)),
         }
         for node in nodes:
@@ -243,6 +243,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="camera image size of random pixels (a bag keeps its own)")
     p.add_argument("--threads", type=int, default=1,
                    help="num_threads parameter: torch CPU threads of the process (0 = torch's default)")
+    p.add_argument("--prefill-dtype", default="auto", choices=["auto", "weights", "bfloat16"],
+                   help="prefill_dtype parameter (auto: bf16 matmuls in prefills on a CPU with native bf16)")
     p.add_argument("--json", type=Path, help="write the report here")
     a = p.parse_args(argv)
     from doe_ros.resources import find_resource
@@ -260,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         model = make_model(a.config, Path(tmp)) if a.config else (a.model or resolve_model_path(""))
         report = run(model, a.duration, a.warmup, a.rate, a.history, a.horizon, tuple(a.size), frames, names,
-                     a.plan_reasoning == "true", a.threads)
+                     a.plan_reasoning == "true", a.threads, a.prefill_dtype)
     text = json.dumps(report, indent=2)
     print(text)
     if a.json:

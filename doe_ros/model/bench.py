@@ -16,9 +16,9 @@ import torch
 
 from doe_ros.model.checkpoint import load_transformer
 from doe_ros.model.config import DoeConfig
-from doe_ros.model.transformer import DoeTransformer, TransformerConfig
+from doe_ros.model.transformer import DoeTransformer, TransformerConfig, auto_prefill_dtype
 
-# the shipped built-in model (7552-id compact vocabulary, 384 wide, 8 layers), with qk-norm in HF's
+# the shipped built-in model's decoder (7552-id compact vocabulary, 256 wide, 6 layers), with qk-norm in HF's
 # [heads, head_dim] form so both implementations load the very same save_pretrained folder
 BUILTIN_BENCH_CONFIG = replace(DoeConfig.builtin().transformer, qk_norm_shape="heads")
 
@@ -192,6 +192,9 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
     fns = {"ours": lambda: ours.prefill(long_prompt, ours.new_cache(max_tokens=bench.prefill_tokens))}
     if hf is not None:
         fns["hf"] = lambda: _hf_prefill(hf, long_prompt)
+    lowp = auto_prefill_dtype(device, dtype)
+    if lowp is not None:  # what DoeWorldModel.from_pretrained turns on here: bf16 matmuls in prefills
+        fns[f"ours_{str(lowp).removeprefix('torch.')}"] = lambda: _prefill_in(ours, lowp, long_prompt)
     t = _best_times(fns, bench.repeats, device)
     for name, seconds in t.items():
         report[f"{name}_prefill_tokens_per_s"] = bench.prefill_tokens / seconds
@@ -202,6 +205,15 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
     if bench.compile:
         report.update(_compiled(ours, prompt, n, bench, log))
     return report
+
+
+def _prefill_in(model: DoeTransformer, dtype: torch.dtype, ids: torch.Tensor) -> None:
+    """One prefill with the model's prefill dtype set to `dtype` (reset after)."""
+    model.set_prefill_dtype(dtype)
+    try:
+        model.prefill(ids, model.new_cache(max_tokens=ids.shape[1]))
+    finally:
+        model.set_prefill_dtype(None)
 
 
 @torch.inference_mode()

@@ -89,6 +89,17 @@ class VocabMasks:
         action = mask([lay.yaw_ids(), lay.mask_ids()])
         action[lay.boa] = action[lay.eoa] = True
         self.action_only = action.to(dev)  # ids that never occur in text (x/y bins double as numbers)
+        self._windows: dict[int, tuple[torch.Tensor, range]] = {}
+
+    def window(self, allowed: torch.Tensor) -> range:
+        """The smallest id range holding every id of the mask `allowed` (cached per mask): the logits a
+        sampling step needs (image codes: 1024 of the built-in model's 7552 ids)."""
+        hit = self._windows.get(id(allowed))
+        if hit is None or hit[0] is not allowed:
+            ids = allowed.nonzero().flatten()
+            window = range(int(ids[0]), int(ids[-1]) + 1) if ids.numel() else range(self.size)
+            hit = self._windows[id(allowed)] = (allowed, window)
+        return hit[1]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -234,6 +245,7 @@ def guided_scores(cond: torch.Tensor, uncond: torch.Tensor, scale: float) -> tor
 
 
 VALUE_TOP_P = 0.9  # probability mass of the bins averaged by `value_mean`
+NUCLEUS_TOPK = 256  # nucleus_mean_id looks at this many top ids first (sorting all 7552 ids: 380 us, top 256: 25 us)
 
 
 def nucleus_mean_id(scores: torch.Tensor) -> int:
@@ -244,7 +256,11 @@ def nucleus_mean_id(scores: torch.Tensor) -> int:
     distribution jumps between neighbouring modes. The mean is rounded to the nearest allowed id.
     """
     probs = torch.softmax(scores.float(), dim=-1)
-    p, ids = torch.sort(probs, descending=True)
+    # a trained model's nucleus is a few dozen bins: the top NUCLEUS_TOPK ids, sorted, unless they hold
+    # less than the nucleus mass (then every id, as before)
+    p, ids = torch.topk(probs, min(NUCLEUS_TOPK, probs.numel()))
+    if float(p.sum()) < VALUE_TOP_P:
+        p, ids = torch.sort(probs, descending=True)
     keep = int(torch.searchsorted(torch.cumsum(p, 0), torch.tensor(VALUE_TOP_P)).clamp(max=len(p) - 1)) + 1
     p, ids = p[:keep], ids[:keep]
     mean = float((p * ids.to(p.dtype)).sum() / p.sum())
@@ -274,25 +290,28 @@ def sample(scores: torch.Tensor, allowed: torch.Tensor, spec: SampleSpec,
 
 
 @torch.inference_mode()
-def feed(model: "DoeTransformer", cache: "KVCache", ids: list[int]) -> torch.Tensor:
-    """Append `ids` to the cache in one forward pass; returns the last position's logits (V,)."""
+def feed(model: "DoeTransformer", cache: "KVCache", ids: list[int], vocab: range | None = None) -> torch.Tensor:
+    """Append `ids` to the cache in one forward pass; returns the last position's logits (V,), or only
+    those of the ids in `vocab`."""
     if not ids:
         raise ValueError("feed: no ids")
     x = torch.tensor([ids], dtype=torch.long, device=model.lm_head.weight.device)
-    return model(x, cache, last_only=True)[0, -1]
+    return model(x, cache, last_only=True, vocab=vocab)[0, -1]
 
 
 @dataclass
 class Trace:
-    """Per sampled step: the grammar kind and the final scores (after CFG, before masking)."""
+    """Per sampled step: the grammar kind, the id window scored and the final scores of its ids (after
+    CFG, before masking): scores[i][j] is the score of id windows[i][j]."""
 
     kinds: list[str]
     scores: list[torch.Tensor]
+    windows: list[range]
 
     @classmethod
     def empty(cls) -> "Trace":
         """A trace with no steps yet."""
-        return cls([], [])
+        return cls([], [], [])
 
 
 @torch.inference_mode()
@@ -315,22 +334,27 @@ def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor | N
     ucache = None
     ulogits = None
     use_cfg = cfg_scale != 1.0 and isinstance(grammar, ImageGrammar)
+    masks: VocabMasks | None = getattr(grammar, "masks", None)
     while not grammar.done:
         allowed = grammar.allowed()
         if isinstance(allowed, int):
             tok = allowed
         else:
+            # only the logits of the allowed ids' window are computed (the caller's come whole: cut)
+            window = masks.window(allowed) if masks is not None else range(allowed.numel())
             if pending:
-                logits = feed(model, cache, pending)
+                logits = feed(model, cache, pending, window)
+            elif logits.shape[-1] != len(window):
+                logits = logits[window.start : window.stop]
             if use_cfg and grammar.guided:
                 if ucache is None:
                     # BOI + size tokens are in: start the unconditional branch from them, in its own cache
                     # sized for the whole block (rows of w codes + newline, EOI), so it never grows mid-image
                     body = grammar.h * (grammar.w + 1) + 1
                     ucache = model.new_cache(max_tokens=len(grammar.since_boi) + body, dtype=cache.dtype)
-                    ulogits = feed(model, ucache, grammar.since_boi)
+                    ulogits = feed(model, ucache, grammar.since_boi, window)
                 elif pending:
-                    ulogits = feed(model, ucache, pending)
+                    ulogits = feed(model, ucache, pending, window)
             pending = []
             scores = logits
             if ulogits is not None and grammar.guided:
@@ -338,7 +362,8 @@ def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor | N
             if trace is not None:
                 trace.kinds.append(type(grammar).__name__)
                 trace.scores.append(scores.detach().float().cpu().clone())
-            tok = sample(scores, allowed, spec, generator)
+                trace.windows.append(window)
+            tok = window.start + sample(scores, allowed[window.start : window.stop], spec, generator)
         grammar.advance(tok)
         out.append(tok)
         if grammar.done and not feed_last:
@@ -397,9 +422,13 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
     # yaw and EOA of waypoint 1 are not in the cache yet: they go in the same pass as the masks
     chunk = [*wp1[-2:], *mask_ids, lay.sep]
     x = torch.tensor([chunk], dtype=torch.long, device=model.lm_head.weight.device)
-    out = model(x, cache)[0, 1:].float()  # from EOA on: out[j] follows chunk token j + 1
+    # only the bin ids are ever picked here: logits of the id range spanning both bin blocks
+    xy, yaw = lay.number_ids(), lay.yaw_ids()
+    bins = range(min(xy.start, yaw.start), max(xy.stop, yaw.stop))
+    out = model(x, cache, vocab=bins)[0, 1:].float()  # from EOA on: out[j] follows chunk token j + 1
     ids = list(wp1)
-    slot_masks = (None, masks.xy, masks.xy, masks.yaw, None)
+    window = slice(bins.start, bins.stop)
+    slot_masks = (None, masks.xy[window], masks.xy[window], masks.yaw[window], None)
     for j in range(len(mask_ids)):
         slot = j % TOKENS_PER_WAYPOINT
         if slot == 0:
@@ -407,5 +436,5 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
         elif slot == TOKENS_PER_WAYPOINT - 1:
             ids.append(lay.eoa)
         else:
-            ids.append(sample(out[j], slot_masks[slot], spec, None))
+            ids.append(bins.start + sample(out[j], slot_masks[slot], spec, None))
     return ids

@@ -21,6 +21,11 @@ from doe_ros.model.kv_cache import KVCache
 QK_NORM_EPS = 1e-5  # hard-wired in Chameleon's qk LayerNorm, independent of rms_norm_eps
 INIT_STD = 0.02  # Chameleon's initializer_range
 QK_NORM_SHAPES = ("heads", "single")
+# A pass over at least this many tokens runs the decoder's linears in `prefill_dtype` when one is set: there
+# they are matrix products, which bf16 runs ~2x faster on CPUs with AVX512-BF16/AMX (206 x 256 x 1536:
+# 1.73 -> 0.81 ms on the dev box), while one-token matrix-vector steps are faster in fp32 (60 vs 78 us).
+PREFILL_MIN_TOKENS = 8
+BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")  # /proc/cpuinfo flags of CPUs that multiply bf16 natively
 
 
 @dataclass(frozen=True)
@@ -203,6 +208,7 @@ class ForwardContext(NamedTuple):
     start: int  # cache slot of the first new token
     mask: torch.Tensor | None  # boolean (T, start + T) for a chunk after cached tokens, else None
     causal: bool
+    lowp: torch.dtype | None  # run the fused linears in this dtype (DoeTransformer.prefill_dtype), else None
 
 
 class Fused:
@@ -218,6 +224,7 @@ class Fused:
         # (parameter dict, name, address): checked every call, so no Module.__getattr__ in the loop
         self._slots = [(m._parameters, name, p.data_ptr()) for m in modules for name, p in m._parameters.items()
                        if p is not None]
+        self._lowp: tuple | None = None  # ((dtype, member versions), weight, bias, out_weight, out_bias)
 
     def valid(self) -> bool:
         """True while every member still is a view into the shared tensors."""
@@ -226,6 +233,37 @@ class Fused:
             if p is None or p.data_ptr() != ptr:
                 return False
         return True
+
+    def weights(self, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, ...]:
+        """(weight, bias, out_weight, out_bias), or copies in `dtype`, made again after any in-place change
+        of a member (an optimizer step bumps its version counter)."""
+        tensors = (self.weight, self.bias, self.out_weight, self.out_bias)
+        if dtype is None or dtype == self.weight.dtype:
+            return tensors
+        key = (dtype, tuple(params[name]._version for params, name, _ in self._slots))
+        if self._lowp is None or self._lowp[0] != key:
+            self._lowp = (key, *(None if t is None else t.to(dtype) for t in tensors))
+        return self._lowp[1:]
+
+
+def auto_prefill_dtype(device: torch.device | str, weight_dtype: torch.dtype) -> torch.dtype | None:
+    """bfloat16 for fp32 weights on a CPU with native bf16 products (where it halves the prefill matmuls),
+    else None (on GPUs the weights are bf16/fp16 already; without AVX512-BF16 bf16 is emulated, slower)."""
+    if torch.device(device).type != "cpu" or weight_dtype != torch.float32:
+        return None
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:  # not Linux: no way to tell, stay exact
+        return None
+    return torch.bfloat16 if any(flag in flags for flag in BF16_CPU_FLAGS) else None
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """F.linear computed in the weight's dtype; the result comes back in x's dtype."""
+    if weight.dtype == x.dtype:
+        return F.linear(x, weight, bias)
+    return F.linear(x.to(weight.dtype), weight, bias).to(x.dtype)
 
 
 @torch.no_grad()
@@ -279,7 +317,8 @@ class Attention(nn.Module):
         H, KV, D = self.heads, self.kv_heads, self.head_dim
         fused, norm = self.fused, self.fused_norm
         if fused is not None and fused.valid():
-            qkv = F.linear(x, fused.weight, fused.bias)  # slices of one output are views: no split, no copies
+            weight, bias, out_weight, out_bias = fused.weights(ctx.lowp)
+            qkv = linear(x, weight, bias)  # slices of one output are views: no split, no copies
             q, k, v = qkv[..., : H * D], qkv[..., H * D : (H + KV) * D], qkv[..., (H + KV) * D :]
         else:
             fused = None
@@ -305,7 +344,7 @@ class Attention(nn.Module):
         y = F.scaled_dot_product_attention(
             q.transpose(1, 2), k, v, attn_mask=ctx.mask, is_causal=ctx.causal, enable_gqa=KV != H
         ).transpose(1, 2).reshape(B, T, H * D)
-        return self.o_proj(y) if fused is None else F.linear(y, fused.out_weight, fused.out_bias)
+        return self.o_proj(y) if fused is None else linear(y, out_weight, out_bias)
 
 
 class MLP(nn.Module):
@@ -320,13 +359,14 @@ class MLP(nn.Module):
         self.fused: Fused | None = None  # gate+up, set by DoeTransformer.set_decode_layout
         self.hidden = c.intermediate_size
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, lowp: torch.dtype | None = None) -> torch.Tensor:
         fused = self.fused
         if fused is None or not fused.valid():
             return self.down_proj(F.silu(self.gate_proj(x)) * self.up_proj(x))
-        gate_up = F.linear(x, fused.weight, fused.bias)
+        weight, bias, out_weight, out_bias = fused.weights(lowp)
+        gate_up = linear(x, weight, bias)
         gate, up = gate_up[..., : self.hidden], gate_up[..., self.hidden :]
-        return F.linear(F.silu(gate) * up, fused.out_weight, fused.out_bias)
+        return linear(F.silu(gate) * up, out_weight, out_bias)
 
 
 class Block(nn.Module):
@@ -346,9 +386,9 @@ class Block(nn.Module):
         drop = self.dropout if self.training and self.dropout.p > 0 else _identity
         if self.swin_norm:
             x = x + drop(self.input_layernorm(self.self_attn(x, ctx, layer)))
-            return x + drop(self.post_attention_layernorm(self.mlp(x)))
+            return x + drop(self.post_attention_layernorm(self.mlp(x, ctx.lowp)))
         x = x + drop(self.self_attn(self.input_layernorm(x), ctx, layer))
-        return x + drop(self.mlp(self.post_attention_layernorm(x)))
+        return x + drop(self.mlp(self.post_attention_layernorm(x), ctx.lowp))
 
 
 def _identity(x: torch.Tensor) -> torch.Tensor:
@@ -375,6 +415,8 @@ class DoeTransformer(nn.Module):
         self.model = DecoderStack(config)
         self.lm_head = nn.Linear(config.hidden_size, config.vocab_size, bias=False)
         self.rotary = Rotary(config.head_dim, config.rope_theta, config.max_position_embeddings)
+        # set_prefill_dtype: the dtype of the decoder's linears in passes of >= PREFILL_MIN_TOKENS tokens
+        self.prefill_dtype: torch.dtype | None = None
         self.apply(self._init_weights)
 
     @staticmethod
@@ -392,8 +434,10 @@ class DoeTransformer(nn.Module):
         inputs_embeds: torch.Tensor | None = None,
         positions: torch.Tensor | None = None,
         last_only: bool = False,
+        vocab: range | None = None,
     ) -> torch.Tensor:
-        """Logits (B, T, V), or (B, 1, V) with `last_only`.
+        """Logits (B, T, V), or (B, 1, V) with `last_only`; only the ids of `vocab` (a range: (B, T,
+        len(vocab))) when the caller needs no others (the output layer is the widest matrix).
 
         With a cache, positions continue from `cache.position` and the new K/V are appended. `positions`
         (T,) or (B, T) overrides the absolute RoPE positions; the cache then continues after the last one.
@@ -415,14 +459,20 @@ class DoeTransformer(nn.Module):
         # rows (.., T, 1, D) broadcast over the heads of (B, T, heads, D); one query after the cache sees
         # every key, and with no earlier tokens a chunk is plain causal
         cos, sin_signed = cos.to(x.dtype).unsqueeze(-2), sin_signed.to(x.dtype).unsqueeze(-2)
-        ctx = ForwardContext(cos, sin_signed, cache, start, mask, causal=start == 0 and T > 1)
+        lowp = self.prefill_dtype if T >= PREFILL_MIN_TOKENS else None
+        ctx = ForwardContext(cos, sin_signed, cache, start, mask, start == 0 and T > 1, lowp)
         for i, layer in enumerate(self.model.layers):
             x = layer(x, ctx, i)
         if cache is not None:
             cache.advance(T, None if positions is None else int(positions.max()) + 1)
         if last_only:
             x = x[:, -1:]
-        return self.lm_head(self.model.norm(x))
+        x = self.model.norm(x)
+        if vocab is None:
+            return self.lm_head(x)
+        if vocab.step != 1 or not 0 <= vocab.start < vocab.stop <= self.config.vocab_size:
+            raise ValueError(f"vocab must be a contiguous range inside [0, {self.config.vocab_size}), got {vocab}")
+        return F.linear(x, self.lm_head.weight[vocab.start : vocab.stop])
 
     @torch.inference_mode()
     def prefill(self, input_ids: torch.Tensor, cache: KVCache) -> torch.Tensor:
@@ -468,6 +518,15 @@ class DoeTransformer(nn.Module):
         if self.lm_head.weight is not self.model.embed_tokens.weight:  # a tied table stays row-major for lookups
             w = self.lm_head.weight.data
             self.lm_head.weight.data = w.t().contiguous().t() if enabled else w.contiguous()
+        return self
+
+    def set_prefill_dtype(self, dtype: torch.dtype | None) -> DoeTransformer:
+        """Run the decoder's linear layers of multi-token passes (prefill, plan mask pass) in `dtype`
+        (bfloat16), with fp32 accumulation in the kernel; norms, attention, the residual stream, the KV cache
+        and the logits keep the model's dtype. None = off. Needs the decode layout (set_decode_layout)."""
+        if dtype is not None and not dtype.is_floating_point:
+            raise ValueError(f"chunk dtype must be a floating dtype or None, got {dtype}")
+        self.prefill_dtype = dtype
         return self
 
     def no_decay_parameter_names(self) -> list[str]:

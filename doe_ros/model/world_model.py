@@ -32,7 +32,7 @@ from doe_ros.model.kv_cache import KVCache
 from doe_ros.model.pose import poses_to_steps
 from doe_ros.model.sequence import SequenceBuilder
 from doe_ros.model.text import TextTokenizer
-from doe_ros.model.transformer import DoeTransformer, apply_rope
+from doe_ros.model.transformer import DoeTransformer, apply_rope, auto_prefill_dtype
 from doe_ros.model.vocab import chameleon_layout
 from doe_ros.model.vq import VQGAN
 
@@ -214,12 +214,20 @@ class DoeWorldModel:
         return cls(config, new_transformer(config), VQGAN(config.vq), text)
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu",
-                        dtype: torch.dtype | None = None) -> DoeWorldModel:
-        """Our folder (config.json `doe` section) or an HF Chameleon / Lumina-mGPT / Doe-1 folder."""
+    def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu", dtype: torch.dtype | None = None,
+                        prefill_dtype: torch.dtype | str | None = "auto") -> DoeWorldModel:
+        """Our folder (config.json `doe` section) or an HF Chameleon / Lumina-mGPT / Doe-1 folder.
+
+        `prefill_dtype`: the dtype of the decoder's linear layers in multi-token passes (see
+        DoeTransformer.set_prefill_dtype); "auto" = bfloat16 for fp32 weights on a CPU with native bf16, None
+        = the weights' dtype everywhere (exact).
+        """
         folder = Path(path)
         cfg = load_config(folder)
         transformer, tcfg = load_transformer(folder, device, dtype)
+        if prefill_dtype == "auto":
+            prefill_dtype = auto_prefill_dtype(device, transformer.lm_head.weight.dtype)
+        transformer.set_prefill_dtype(prefill_dtype)
         if DOE_SECTION in cfg:
             config = DoeConfig.from_dict(cfg[DOE_SECTION]).with_changes(transformer=tcfg)
             # the bin rows are frozen, so re-writing them is exact for fp32 files and undoes fp16 storage

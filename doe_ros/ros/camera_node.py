@@ -11,6 +11,7 @@ Subclasses convert the session's results into messages in `process()`.
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections import deque
@@ -40,6 +41,11 @@ OUTPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=R
 WARN_EVERY_S = 5.0  # one warning per kind of bad input per this many seconds
 COMPRESSED_SUFFIX = "/compressed"  # image_transport's sub-topic for sensor_msgs/CompressedImage
 SHUTDOWN_WAIT_S = 60.0  # longest destroy_node waits for an inference in flight
+# The inference worker runs Python between torch ops and holds the GIL meanwhile; CPython hands the GIL to a
+# waiting thread only every switch interval (5 ms default), and the executor thread needs it several times
+# per message. With a fast (small) model that starved the camera callbacks (test_overload: 46% of a 30 Hz
+# stream received instead of all); at 1 ms the executor keeps up.
+GIL_SWITCH_S = 0.001
 
 
 class LatestSlot:
@@ -127,6 +133,8 @@ class CameraNode(Node, metaclass=ABCMeta):
         max_rate = float(self.get_parameter("max_rate").value)
         self._period = 1.0 / max_rate if max_rate > 0 else 0.0
         self._worker = threading.Thread(target=self._work, name=f"{self.get_name()}_inference", daemon=True)
+        if sys.getswitchinterval() > GIL_SWITCH_S:  # process-wide; only ever lowered
+            sys.setswitchinterval(GIL_SWITCH_S)
         self.diagnostics = DiagnosticsUpdater(
             self,
             hardware_id=f"{self.session.model_name}@{self.session.device}",

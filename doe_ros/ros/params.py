@@ -19,6 +19,7 @@ from rclpy.parameter import Parameter
 from rclpy.validate_topic_name import validate_topic_name
 
 from doe_ros.ros.session import DTYPES as SESSION_DTYPES
+from doe_ros.ros.session import PREFILL_DTYPES
 
 Value = bool | int | float | str
 Check = Callable[[Value], str | None]  # returns the reason a value is invalid, None when it is fine
@@ -45,6 +46,12 @@ def _device(value: Value) -> str | None:
 
 def _dtype(value: Value) -> str | None:
     return None if value in DTYPES else f"invalid dtype {value!r}; expected one of {', '.join(DTYPES)}"
+
+
+def _prefill_dtype(value: Value) -> str | None:
+    if value in PREFILL_DTYPES:
+        return None
+    return f"invalid prefill_dtype {value!r}; expected one of {', '.join(PREFILL_DTYPES)}"
 
 
 def _frame_id(empty_ok: bool) -> Check:
@@ -124,6 +131,8 @@ SESSION = [
     ParamSpec("model_path", "", "checkpoint folder of the world model ('' = the built-in model)", read_only=True),
     ParamSpec("device", "cpu", "torch device of the model", read_only=True, check=_device),
     ParamSpec("dtype", "auto", "model weights dtype (auto = float32 on cpu, bfloat16 on accelerators)", read_only=True, check=_dtype),
+    ParamSpec("prefill_dtype", "auto", "linear layers of multi-token passes (auto = bfloat16 for float32 weights "
+              "on a CPU with native bf16; weights = the weights' dtype, exact)", read_only=True, check=_prefill_dtype),
     ParamSpec("history_frames", 5, "camera frames of context given to the model (incl. the current one)", (1, MAX_HISTORY_FRAMES), read_only=True),
     ParamSpec(
         "history_period", 0.5,

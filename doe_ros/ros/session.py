@@ -49,6 +49,8 @@ ODOM_WAIT_S = 0.2  # how long a newer frame waits for odometry at its stamp when
 # machine can deliver the odometry of a frame tens of ms after its image)
 ODOM_ACTIVE_S = 2.0  # odometry counts as flowing when a sample arrived this recently (monotonic)
 DTYPES = {"auto": None, "float32": "float32", "bfloat16": "bfloat16", "float16": "float16"}
+# linear layers of multi-token passes: auto = bf16 for fp32 weights on a CPU with native bf16, weights = exact
+PREFILL_DTYPES = {"auto": "auto", "weights": None, "bfloat16": "bfloat16"}
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,7 @@ class SessionConfig:
     model_path: str = ""
     device: str = "cpu"
     dtype: str = "auto"
+    prefill_dtype: str = "auto"
     history_frames: int = 5
     history_period: float = 0.5
     plan_reasoning: bool = True         # plan via description + action in words (Doe-1), else from the image
@@ -95,15 +98,17 @@ def resolve_model_path(model_path: str, builtin: list[Path] | None = None) -> Pa
                     "pass -p model_path:=<checkpoint folder>")
 
 
-def load_model(path: Path, device: str, dtype: str) -> Any:
+def load_model(path: Path, device: str, dtype: str, prefill_dtype: str = "auto") -> Any:
     """DoeWorldModel.from_pretrained with one UserError naming the folder for any failure."""
     import torch
 
     from doe_ros.model.world_model import DoeWorldModel
 
     torch_dtype = None if DTYPES[dtype] is None else getattr(torch, DTYPES[dtype])
+    prefill = PREFILL_DTYPES[prefill_dtype]
+    prefill = getattr(torch, prefill) if prefill not in (None, "auto") else prefill
     try:
-        return DoeWorldModel.from_pretrained(str(path), device=device, dtype=torch_dtype)
+        return DoeWorldModel.from_pretrained(str(path), device=device, dtype=torch_dtype, prefill_dtype=prefill)
     except UserError as err:
         message = str(err)
         raise UserError(message if str(path) in message else f"cannot load model checkpoint {str(path)!r}: {message}") from None
@@ -204,12 +209,10 @@ class DriveSession:
 
     def __init__(self, config: SessionConfig):
         self.config = config
-        if config.num_threads > 0:
-            import torch
-
-            torch.set_num_threads(config.num_threads)
+        self._threaded = threading.local()  # which threads got config.num_threads (see _using_model)
+        self._use_threads()
         self.model_path = resolve_model_path(config.model_path)
-        self.model = load_model(self.model_path, config.device, config.dtype)
+        self.model = load_model(self.model_path, config.device, config.dtype, config.prefill_dtype)
         self.model_name = self.model_path.name
         self.device = config.device
         # The model keeps at most its own history_frames of context; more would be encoded for nothing.
@@ -332,7 +335,7 @@ class DriveSession:
         if entry.description is not None:
             self._count("describe_hits")
             return entry.description
-        with self._model_lock:
+        with self._using_model():
             if entry.description is None:
                 frames = self._frames(entry)
                 entry.description = self.model.describe(frames)
@@ -349,7 +352,7 @@ class DriveSession:
         if entry.plan is not None:
             self._count("plan_hits")
             return entry.plan
-        with self._model_lock:
+        with self._using_model():
             if entry.plan is None:
                 reason = self.config.plan_reasoning
                 if reason:
@@ -370,7 +373,7 @@ class DriveSession:
         if cached is not None:
             self._count("imagine_hits")
             return cached
-        with self._model_lock:
+        with self._using_model():
             cached = entry.imagined.get(action_key)
             if cached is None:
                 cached = list(self.model.imagine(self._frames(entry), actions))
@@ -388,7 +391,7 @@ class DriveSession:
                     raise UserError("no camera frame received yet; cannot answer a question about the scene")
                 key = next(reversed(self._entries))
         entry = self._entry(key)
-        with self._model_lock:
+        with self._using_model():
             text = self.model.answer(self._frames(entry), question)
             self._count("answer_calls")
         return text
@@ -405,9 +408,26 @@ class DriveSession:
         """Change the shared model's sampling settings (e.g. describe_temperature); applies to later calls."""
         if not changes:
             return
-        with self._model_lock:
+        with self._using_model():
             config = self.model.config
             self.model.config = config.with_changes(sampling=replace(config.sampling, **changes))
+
+    @contextmanager
+    def _using_model(self) -> Iterator[None]:
+        """Hold the model lock, in a thread that runs torch with the session's thread count."""
+        with self._model_lock:
+            self._use_threads()
+            yield
+
+    def _use_threads(self) -> None:
+        """Apply `num_threads` to the calling thread once. OpenMP keeps the count per thread: a count set in
+        the constructor's thread does not reach the node workers, which start with OMP_NUM_THREADS (or all
+        cores) instead."""
+        if self.config.num_threads > 0 and not getattr(self._threaded, "done", False):
+            import torch
+
+            torch.set_num_threads(self.config.num_threads)
+            self._threaded.done = True
 
     def snapshot(self) -> dict[str, int]:
         """A copy of the sharing counters."""

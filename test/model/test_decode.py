@@ -70,7 +70,7 @@ def test_forced_tokens_share_a_forward_pass_and_guidance_reads_the_right_logits(
     # and the unconditional logits after BOI.. (one uncached forward pass each, as the reference).
     cache, _, ctx = _context(model, 4)
     prompt = [LAY.text_start + 5, LAY.text_start + 9, LAY.sep]
-    trace = Trace([], [])
+    trace = Trace.empty()
     block, _ = generate_image(model, cache, None, masks, H, W, 1, SampleSpec(1.0, 0), 3.0,
                               torch.Generator().manual_seed(0), trace=trace, prefix=prompt)
     _check_block(block, H, W)
@@ -82,7 +82,9 @@ def test_forced_tokens_share_a_forward_pass_and_guidance_reads_the_right_logits(
     assert len(trace.scores) == len(sampled) == H * W
     for step, j in enumerate(sampled):
         want = guided_scores(cond[len(ctx) + len(prompt) + j - 1], uncond[j - 1], 3.0)
-        torch.testing.assert_close(trace.scores[step], want, atol=1e-4, rtol=1e-4)
+        window = trace.windows[step]  # the image codes' id range: no other logits are computed
+        assert window == range(min(LAY.image_code_ids), max(LAY.image_code_ids) + 1)
+        torch.testing.assert_close(trace.scores[step], want[window.start : window.stop], atol=1e-4, rtol=1e-4)
 
 
 def test_sampled_image_size_follows_size_tokens(model, masks):
@@ -178,8 +180,9 @@ def test_cfg_changes_scores_only_inside_images(model, masks):
     c2 = model.new_cache()
     cond = feed(model, c2, ctx + [LAY.boi, LAY.size_token(H), LAY.size_token(W)]).float()
     uncond = feed(model, model.new_cache(), [LAY.boi, LAY.size_token(H), LAY.size_token(W)]).float()
-    assert torch.allclose(tr.scores[0], guided_scores(cond, uncond, 3.0), atol=1e-4)
-    assert not torch.allclose(tr.scores[0], cond, atol=1e-3)
+    window = slice(tr.windows[0].start, tr.windows[0].stop)
+    assert torch.allclose(tr.scores[0], guided_scores(cond, uncond, 3.0)[window], atol=1e-4)
+    assert not torch.allclose(tr.scores[0], cond[window], atol=1e-3)
     assert guided_scores(cond, uncond, 1.0) is cond
 
 
@@ -202,6 +205,20 @@ def test_value_mean_picks_the_bin_nearest_the_nucleus_mean():
     scores = torch.full((20,), -1e4)
     scores[10] = 0.0
     assert nucleus_mean_id(scores) == 10  # a peaked distribution: its argmax
+
+
+def test_value_mean_of_a_broad_distribution_sorts_everything():
+    from doe_ros.model.decode import NUCLEUS_TOPK, VALUE_TOP_P
+
+    def by_full_sort(scores):  # the definition: sort all ids, keep the VALUE_TOP_P nucleus, mean id
+        p, ids = torch.sort(torch.softmax(scores, -1), descending=True)
+        keep = int((torch.cumsum(p, 0) < VALUE_TOP_P).sum()) + 1
+        return round(float((p[:keep] * ids[:keep]).sum() / p[:keep].sum()))
+
+    gen = torch.Generator().manual_seed(0)
+    for width in (3.0, 0.05):  # nucleus inside the top NUCLEUS_TOPK ids / far wider than them
+        scores = torch.randn(8 * NUCLEUS_TOPK, generator=gen) * width
+        assert nucleus_mean_id(scores) == by_full_sort(scores)
 
 
 def test_value_mean_plans_stay_valid(model, masks):

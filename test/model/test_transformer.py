@@ -274,3 +274,44 @@ def test_decode_layout_falls_back_after_to_and_trains():
         fused = model(x)
         model.set_decode_layout(False)
         torch.testing.assert_close(model(x), fused, atol=1e-5, rtol=1e-5)
+
+
+def test_prefill_dtype_runs_multi_token_passes_in_bf16_and_follows_updates():
+    from doe_ros.model.transformer import PREFILL_MIN_TOKENS
+
+    model = make_model().set_decode_layout()
+    x = ids(1, 2 * PREFILL_MIN_TOKENS)
+    with torch.no_grad():
+        ref = model(x)
+        model.set_prefill_dtype(torch.bfloat16)
+        low = model(x)
+        # a chunk runs in bf16: close to fp32, not equal, and the logits stay fp32
+        assert low.dtype == torch.float32 and not torch.equal(low, ref)
+        torch.testing.assert_close(low, ref, atol=0.05, rtol=0.05)
+        # fewer tokens than PREFILL_MIN_TOKENS: the fp32 path, bit for bit
+        short = x[:, : PREFILL_MIN_TOKENS - 1]
+        model.set_prefill_dtype(None)
+        exact = model(short)
+        model.set_prefill_dtype(torch.bfloat16)
+        assert torch.equal(model(short), exact)
+        # an in-place update (an optimizer step) reaches the bf16 copies
+        mlp = model.model.layers[1].mlp
+        mlp.down_proj.weight.mul_(-1.0)
+        changed = model(x)
+        model.set_prefill_dtype(None)
+        torch.testing.assert_close(changed, model(x), atol=0.05, rtol=0.05)
+        assert (changed - low).abs().max() > 0.1
+    with pytest.raises(ValueError, match="floating"):
+        model.set_prefill_dtype(torch.int8)
+
+
+def test_vocab_range_gives_those_logits_only():
+    model = make_model().set_decode_layout()
+    x = ids(2, 6)
+    with torch.no_grad():
+        full = model(x)
+        part = model(x, vocab=range(10, 40))
+    assert part.shape == (2, 6, 30)
+    torch.testing.assert_close(part, full[..., 10:40], atol=1e-6, rtol=1e-6)
+    with pytest.raises(ValueError, match="contiguous range"):
+        model(x, vocab=range(0, TINY.vocab_size + 1))
