@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 NS = 1_000_000_000
+RSS_EVERY_S = 10.0
 
 
 def rss_bytes() -> int:
@@ -185,7 +186,10 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         rss0 = rss_bytes()
         t0 = time.monotonic()
         published0 = camera.published
-        wait.wait(duration)
+        rss_trace = []  # (s, MiB) every RSS_EVERY_S: a leak grows steadily, warm-up growth levels off
+        while (now := time.monotonic() - t0) < duration:
+            rss_trace.append([round(now, 1), round(rss_bytes() / 2**20, 1)])
+            wait.wait(min(RSS_EVERY_S, duration - now))
         rss1 = rss_bytes()
         elapsed = time.monotonic() - t0
         published = camera.published - published0
@@ -197,7 +201,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             "history_frames": nodes[0].session.history_frames,
             "predictor_horizon": horizon, "published_frames": published,
             "rss_mib_after_warmup": round(rss0 / 2**20, 1), "rss_mib_end": round(rss1 / 2**20, 1),
-            "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2),
+            "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2), "rss_mib_trace": rss_trace,
             "num_threads": int(threads), "prefill_dtype": prefill_dtype, "nodes": {}, "session": nodes[0].session.snapshot(),
             "model_calls": model_call_means(totals0, dict(model.totals)),
         }

@@ -318,33 +318,39 @@ class DoeWorldModel:
             return plan.copy()
 
     def imagine(self, frames: Sequence[Frame], actions: np.ndarray) -> list[np.ndarray]:
-        """Prediction: one imagined frame (config size, uint8 RGB) per waypoint of `actions` (k, 3) cumulative."""
+        """Prediction: one imagined frame (config size, uint8 RGB) per waypoint of `actions` (k, 3) cumulative.
+
+        The live context is locked only while it is brought to `frames` and forked: the frames are generated
+        in the fork, so other calls (a planner on the next camera frame) run meanwhile instead of waiting
+        seconds; the transformer's forward is safe to run from two threads (per-call state only).
+        """
         actions = np.asarray(actions, dtype=np.float64)
         if actions.ndim != 2 or actions.shape[1] != 3 or len(actions) == 0 or not np.all(np.isfinite(actions)):
             raise ValueError(f"actions: expected a finite (k, 3) array of cumulative poses, got shape {actions.shape}")
         with self._lock:
             stats = self._begin("imagine")
             self._sync(frames, stats)
-            t0 = time.perf_counter()
             cache = self.stream.cache.fork()  # what-if: the live context stays untouched
-            s, h_w = self.config.sampling, self.config.grid
-            gen = self._generator()
-            b = self.builder
-            images = []
-            for motion in poses_to_steps(actions):
-                ids = (b.prompt_ids(self.config.prompts.plan) + b.plan_block_ids(motion)
-                       + b.prompt_ids(b.draw_prompt(False)))
-                stats.tokens_prompt += len(ids)
-                block, _ = generate_image(self.transformer, cache, None, self.masks, h_w[0], h_w[1],
-                                          self.config.size_token_unit,
-                                          SampleSpec(s.image_temperature, s.image_top_k), s.cfg_scale, gen,
-                                          prefix=ids)
-                stats.tokens_generated += len(block)
-                codes = image_block_codes(block, self.layout, self.config.size_token_unit)
-                images.append(self._decode_image(codes))
-            stats.task_ms = _ms(t0)
+            config, gen = self.config, self._generator()
+        t0 = time.perf_counter()
+        s, h_w = config.sampling, config.grid
+        b = self.builder
+        images = []
+        for motion in poses_to_steps(actions):
+            ids = (b.prompt_ids(config.prompts.plan) + b.plan_block_ids(motion)
+                   + b.prompt_ids(b.draw_prompt(False)))
+            stats.tokens_prompt += len(ids)
+            block, _ = generate_image(self.transformer, cache, None, self.masks, h_w[0], h_w[1],
+                                      config.size_token_unit,
+                                      SampleSpec(s.image_temperature, s.image_top_k), s.cfg_scale, gen,
+                                      prefix=ids)
+            stats.tokens_generated += len(block)
+            codes = image_block_codes(block, self.layout, config.size_token_unit)
+            images.append(self._decode_image(codes))
+        stats.task_ms = _ms(t0)
+        with self._lock:
             self._end(stats)
-            return images
+        return images
 
     def reset(self) -> None:
         """Forget the live context (the next call encodes all its frames)."""

@@ -373,15 +373,14 @@ class DriveSession:
         if cached is not None:
             self._count("imagine_hits")
             return cached
-        with self._using_model():
-            cached = entry.imagined.get(action_key)
-            if cached is None:
-                cached = list(self.model.imagine(self._frames(entry), actions))
-                entry.imagined[action_key] = cached
-                self._count("imagine_calls")
-            else:
-                self._count("imagine_hits")
-        return cached
+        # Not under the model lock: the model locks its live context only to fork it and generates the
+        # frames in the fork, so the planner and perception keep answering during the seconds this takes.
+        self._use_threads()
+        cached = list(self.model.imagine(self._frames(entry), actions))
+        with self._state:
+            entry.imagined.setdefault(action_key, cached)  # a concurrent call for the same key: first wins
+            self.stats.imagine_calls += 1
+            return entry.imagined[action_key]
 
     def answer(self, question: str, key: int | None = None) -> str:
         """Answer a question about frame `key` (default: the newest frame); UserError before any frame."""

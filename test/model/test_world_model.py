@@ -218,6 +218,36 @@ def test_tasks_never_pollute_the_live_context(model):
     assert torch.equal(model.next_token_logits(), before)
 
 
+def test_imagine_generates_outside_the_lock_so_other_calls_proceed(monkeypatch):
+    import threading
+
+    from doe_ros.model import world_model as wm
+
+    model = DoeWorldModel.random_init(TINY, seed=0)
+    frames = make_frames(3, seed=11)
+    ref = model.imagine(frames, np.array([[4.0, 0.0, 0.0]]))
+    generating, release = threading.Event(), threading.Event()
+    real = wm.generate_image
+
+    def slow_generate_image(*args, **kwargs):  # imagination that takes until the main thread says so
+        generating.set()
+        assert release.wait(30)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(wm, "generate_image", slow_generate_image)
+    out = []
+    worker = threading.Thread(target=lambda: out.append(model.imagine(frames, np.array([[4.0, 0.0, 0.0]]))))
+    worker.start()
+    assert generating.wait(30)
+    try:  # a plan for a newer frame while the imagination is under way
+        newer = Frame(frames[-1].image, frames[-1].stamp_ns + 500_000_000, MOTION)
+        assert model.plan(frames[1:] + [newer], reason=False).shape == (TINY.horizon, 3)
+    finally:
+        release.set()
+    worker.join(30)
+    assert len(out) == 1 and all(np.array_equal(a, b) for a, b in zip(out[0], ref))  # the fork was untouched
+
+
 def test_description_is_cached_per_frame(model):
     frames = make_frames(2, seed=7)
     model.reset()
