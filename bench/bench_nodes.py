@@ -230,6 +230,8 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
 
 def main(argv: list[str] | None = None) -> int:
     """Parse flags, run, print and optionally save the JSON report."""
+    from doe_ros.model.transformer import PREFILL_DTYPE_NAMES
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", type=Path, help="checkpoint folder (default: the shipped built-in model)")
     p.add_argument("--config", choices=["tiny", "builtin"], help="use a random-init model of this preset instead")
@@ -247,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="camera image size of random pixels (a bag keeps its own)")
     p.add_argument("--threads", type=int, default=1,
                    help="num_threads parameter: torch CPU threads of the process (0 = torch's default)")
-    p.add_argument("--prefill-dtype", default="auto", choices=["auto", "weights", "bfloat16"],
+    p.add_argument("--prefill-dtype", default="auto", choices=PREFILL_DTYPE_NAMES,
                    help="prefill_dtype parameter (auto: bf16 matmuls in prefills on a CPU with native bf16)")
     p.add_argument("--json", type=Path, help="write the report here")
     a = p.parse_args(argv)

@@ -58,12 +58,13 @@ class EvalConfig:
     meteor: bool = True
     device: str = "cpu"
     direct_plan: bool = False       # planning: straight from the image (the nodes' plan_reasoning:=false)
+    prefill_dtype: str = "auto"     # the nodes' prefill_dtype parameter: auto | weights (exact) | bfloat16
 
 
 # ------------------------------------------------------------------------------------------- models
 
 
-def load_model(spec: str, device: str = "cpu"):
+def load_model(spec: str, device: str = "cpu", prefill_dtype: str = "auto"):
     """(model or None, info): a checkpoint folder, 'random'/'random-tiny' (untrained), 'none', or '' = built-in."""
     if spec == NONE_MODEL:
         return None, {"name": NONE_MODEL, "untrained": False, "path": None}
@@ -87,8 +88,10 @@ def load_model(spec: str, device: str = "cpu"):
     if not (path / "config.json").is_file():
         raise UserError(f"model {spec!r} is not a checkpoint folder (no config.json); expected a folder written by "
                         "save_pretrained, 'random', 'random-tiny' or 'none'")
-    return DoeWorldModel.from_pretrained(path, device=device), {"name": path.name, "untrained": False,
-                                                                "path": str(path)}
+    from doe_ros.model.transformer import prefill_dtype_from_name
+
+    model = DoeWorldModel.from_pretrained(path, device=device, prefill_dtype=prefill_dtype_from_name(prefill_dtype))
+    return model, {"name": path.name, "untrained": False, "path": str(path)}
 
 
 def model_frames(samples: Sequence) -> list:
@@ -184,7 +187,7 @@ def _init_worker(cfg: EvalConfig, single_thread: bool = False) -> None:
         torch.set_num_threads(1)  # W workers on W cores: no oversubscription
     _Worker.cfg = cfg
     _Worker.source = SampleSource(cfg)
-    _Worker.model, _ = load_model(cfg.model, cfg.device)
+    _Worker.model, _ = load_model(cfg.model, cfg.device, cfg.prefill_dtype)
 
 
 def _history(source: SampleSource, index: int, history: int) -> list:
@@ -496,6 +499,8 @@ def headline(metrics: dict) -> dict:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """`doe-ros eval planning|vqa|video --data DIR [--model M] [--workers W] ...`."""
+    from doe_ros.model.transformer import PREFILL_DTYPE_NAMES
+
     parser.add_argument("task", choices=TASKS, help="what to evaluate")
     parser.add_argument("--data", default="", help="shard folder (doe-ros world --format shards)")
     parser.add_argument("--nuscenes-info", default="", help="nuScenes/OmniDrive info pickle (instead of --data)")
@@ -514,6 +519,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="planning: plan straight from the image, without the description and action "
                              "turns (the nodes' plan_reasoning:=false)")
     parser.add_argument("--device", default="cpu", help="torch device of the model")
+    parser.add_argument("--prefill-dtype", default="auto", choices=PREFILL_DTYPE_NAMES,
+                        help="linear layers of multi-token passes (auto: bf16 on a CPU with native bf16; "
+                             "weights: exact)")
     parser.add_argument("--out", default="", help="output folder (default out/eval_TASK)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -528,7 +536,7 @@ def run(args: argparse.Namespace) -> int:
                      nuscenes_root=args.nuscenes_root, nuscenes_qa=args.nuscenes_qa, model=args.model,
                      workers=args.workers, stride=args.stride, limit=args.limit, history=args.history,
                      qa_per_sample=args.qa_per_sample, meteor=not args.no_meteor, device=args.device,
-                     direct_plan=args.direct_plan)
+                     direct_plan=args.direct_plan, prefill_dtype=args.prefill_dtype)
     metrics = evaluate(cfg, progress=not args.no_progress)
     out = Path(args.out or os.path.join("out", f"eval_{args.task}"))
     report = write_report(metrics, out)

@@ -43,8 +43,9 @@ class Prompts:
 class SamplingConfig:
     """Per-modality decoding (Doe-1's configs/nusc.py intended values; temperature 0 = greedy).
 
-    Plans are always deterministic (argmax, or the nucleus mean with `plan_value_mean`). Sampling is seeded with `seed` on every call, so the same inputs give the
-    same outputs (replays stay deterministic).
+    Plans are always deterministic (argmax, or the nucleus mean with `plan_value_mean`). Every call samples
+    from a generator seeded with `seed`, the frame's stamp and the task, so the same inputs give the same
+    outputs (replays stay deterministic) while different frames draw independently.
     """
 
     describe_temperature: float = 0.3

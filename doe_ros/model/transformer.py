@@ -259,6 +259,16 @@ def auto_prefill_dtype(device: torch.device | str, weight_dtype: torch.dtype) ->
     return torch.bfloat16 if any(flag in flags for flag in BF16_CPU_FLAGS) else None
 
 
+PREFILL_DTYPE_NAMES = ("auto", "weights", "bfloat16")  # a parameter / CLI option's values
+
+
+def prefill_dtype_from_name(name: str) -> torch.dtype | str | None:
+    """'auto' -> 'auto' (from_pretrained decides), 'weights' -> None (exact), 'bfloat16' -> torch.bfloat16."""
+    if name not in PREFILL_DTYPE_NAMES:
+        raise ValueError(f"prefill dtype {name!r}: expected one of {', '.join(PREFILL_DTYPE_NAMES)}")
+    return {"auto": "auto", "weights": None, "bfloat16": torch.bfloat16}[name]
+
+
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     """F.linear computed in the weight's dtype; the result comes back in x's dtype."""
     if weight.dtype == x.dtype:

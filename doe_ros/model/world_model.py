@@ -11,6 +11,7 @@ the tip and truncated back, imagine runs in a fork, so generated tokens never po
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
 from dataclasses import dataclass, field
@@ -293,7 +294,7 @@ class DoeWorldModel:
                 s = self.config.sampling
                 ids, _ = generate_text(self.transformer, self.stream.cache, logits, self.masks,
                                        SampleSpec(s.answer_temperature, s.answer_top_k), s.max_text_tokens,
-                                       self._generator())
+                                       self._generator(entry, "answer:" + question.strip()))
                 stats.tokens_generated += len(ids)
             finally:
                 self.stream.cache.truncate(tip)
@@ -329,9 +330,9 @@ class DoeWorldModel:
             raise ValueError(f"actions: expected a finite (k, 3) array of cumulative poses, got shape {actions.shape}")
         with self._lock:
             stats = self._begin("imagine")
-            self._sync(frames, stats)
+            entry = self._sync(frames, stats)
             cache = self.stream.cache.fork()  # what-if: the live context stays untouched
-            config, gen = self.config, self._generator()
+            config, gen = self.config, self._generator(entry, "imagine")
         t0 = time.perf_counter()
         s, h_w = config.sampling, config.grid
         b = self.builder
@@ -550,7 +551,7 @@ class DoeWorldModel:
         s = self.config.sampling
         ids, _ = generate_text(self.transformer, self.stream.cache, logits, self.masks,
                                SampleSpec(s.describe_temperature, s.describe_top_k), s.max_text_tokens,
-                               self._generator())
+                               self._generator(entry, "describe"))
         stats.tokens_generated += len(ids)
         entry.description_ids = ids
         return ids
@@ -574,7 +575,7 @@ class DoeWorldModel:
                     s = self.config.sampling
                     entry.action_ids, _ = generate_text(
                         self.transformer, cache, logits, self.masks, SampleSpec(s.answer_temperature, s.answer_top_k),
-                        s.max_text_tokens, self._generator())
+                        s.max_text_tokens, self._generator(entry, "action"))
                     stats.tokens_generated += len(entry.action_ids)
             values = self._plan_block(stats)
         finally:
@@ -598,9 +599,13 @@ class DoeWorldModel:
         return self.action.decode_plan(ids)
 
     # ------------------------------------------------------------------ helpers
-    def _generator(self) -> torch.Generator:
-        """A fresh CPU generator per call: the same inputs give the same samples."""
-        return torch.Generator().manual_seed(int(self.config.sampling.seed))
+    def _generator(self, entry: FrameEntry, task: str) -> torch.Generator:
+        """A fresh CPU generator per call, seeded from the sampling seed, the frame's stamp and the task: the
+        same inputs give the same samples, and different frames get independent draws (one seed for every
+        call made all answers share their random numbers: an eval's sampled outputs moved together)."""
+        key = f"{int(self.config.sampling.seed)}|{entry.stamp_ns}|{task}".encode()
+        seed = int.from_bytes(hashlib.blake2b(key, digest_size=8).digest(), "little") >> 1
+        return torch.Generator().manual_seed(seed)
 
     def _text(self, ids: list[int]) -> str:
         body = [i for i in ids if i != self.layout.sep]

@@ -19,7 +19,6 @@ from rclpy.parameter import Parameter
 from rclpy.validate_topic_name import validate_topic_name
 
 from doe_ros.ros.session import DTYPES as SESSION_DTYPES
-from doe_ros.ros.session import PREFILL_DTYPES
 
 Value = bool | int | float | str
 Check = Callable[[Value], str | None]  # returns the reason a value is invalid, None when it is fine
@@ -49,9 +48,11 @@ def _dtype(value: Value) -> str | None:
 
 
 def _prefill_dtype(value: Value) -> str | None:
-    if value in PREFILL_DTYPES:
+    from doe_ros.model.transformer import PREFILL_DTYPE_NAMES  # torch: imported when a node checks it
+
+    if value in PREFILL_DTYPE_NAMES:
         return None
-    return f"invalid prefill_dtype {value!r}; expected one of {', '.join(PREFILL_DTYPES)}"
+    return f"invalid prefill_dtype {value!r}; expected one of {', '.join(PREFILL_DTYPE_NAMES)}"
 
 
 def _frame_id(empty_ok: bool) -> Check:

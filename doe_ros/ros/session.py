@@ -49,8 +49,6 @@ ODOM_WAIT_S = 0.2  # how long a newer frame waits for odometry at its stamp when
 # machine can deliver the odometry of a frame tens of ms after its image)
 ODOM_ACTIVE_S = 2.0  # odometry counts as flowing when a sample arrived this recently (monotonic)
 DTYPES = {"auto": None, "float32": "float32", "bfloat16": "bfloat16", "float16": "float16"}
-# linear layers of multi-token passes: auto = bf16 for fp32 weights on a CPU with native bf16, weights = exact
-PREFILL_DTYPES = {"auto": "auto", "weights": None, "bfloat16": "bfloat16"}
 
 
 @dataclass(frozen=True)
@@ -104,9 +102,10 @@ def load_model(path: Path, device: str, dtype: str, prefill_dtype: str = "auto")
 
     from doe_ros.model.world_model import DoeWorldModel
 
+    from doe_ros.model.transformer import prefill_dtype_from_name
+
     torch_dtype = None if DTYPES[dtype] is None else getattr(torch, DTYPES[dtype])
-    prefill = PREFILL_DTYPES[prefill_dtype]
-    prefill = getattr(torch, prefill) if prefill not in (None, "auto") else prefill
+    prefill = prefill_dtype_from_name(prefill_dtype)
     try:
         return DoeWorldModel.from_pretrained(str(path), device=device, dtype=torch_dtype, prefill_dtype=prefill)
     except UserError as err:

@@ -356,3 +356,14 @@ def test_hf_chameleon_folder_loads_through_the_same_code(tmp_path):
     assert plan.shape == (6, 3) and np.all(np.isfinite(plan))
     assert m.stream.frames[0].plan is plan or np.array_equal(m.stream.frames[0].plan, plan)
     assert m.layout.boa == 10004  # Doe-1's action-block hint (reference 1.5)
+
+
+def test_sampling_streams_are_per_frame_and_task(model):
+    from doe_ros.model.world_model import FrameEntry
+
+    def draws(stamp, task):
+        return torch.rand(4, generator=model._generator(FrameEntry(stamp, None, [], []), task))
+
+    assert torch.equal(draws(1_000, "describe"), draws(1_000, "describe"))  # same inputs, same samples
+    assert not torch.equal(draws(1_000, "describe"), draws(500_001_000, "describe"))  # frames independent
+    assert not torch.equal(draws(1_000, "describe"), draws(1_000, "action"))
