@@ -149,36 +149,42 @@ class Rotary(nn.Module):
         self.theta = theta
         self.size = max_positions
         # plain attributes, not buffers: rebuilt on first use, so meta-device construction (streaming
-        # checkpoint load) and .to(device) need no special care
-        self._cos: torch.Tensor | None = None
-        self._sin: torch.Tensor | None = None
-        self._sin_signed: torch.Tensor | None = None  # see signed_sin
+        # checkpoint load) and .to(device) need no special care. One tuple (cos, sin, signed sin), swapped in
+        # whole: a thread reading it never sees tables of two sizes (imagination runs beside other calls).
+        self._tables: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
-    def _build(self, size: int, device: torch.device) -> None:
+    def _build(self, size: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Table in fp32 exactly as HF computes it: positions * inv_freq, then cos/sin."""
         inv_freq = 1.0 / (self.theta ** (torch.arange(0, self.head_dim, 2, dtype=torch.float) / self.head_dim))
         freqs = torch.arange(size, dtype=torch.float)[:, None] * inv_freq[None, :]
         emb = torch.cat((freqs, freqs), dim=-1)
-        self._cos, self._sin = emb.cos().to(device), emb.sin().to(device)
-        self._sin_signed = signed_sin(self._sin)
-        self.size = size
+        cos, sin = emb.cos().to(device), emb.sin().to(device)
+        self._tables = tables = (cos, sin, signed_sin(sin))  # see signed_sin
+        self.size = max(self.size, size)
+        return tables
 
-    def table(self, end: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-        """cos/sin tables covering positions [0, end) on `device` (grown by doubling: streams run long)."""
-        if self._cos is None or self._cos.device != device or end > self._cos.shape[0]:
+    def _covering(self, end: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(cos, sin, signed sin) covering positions [0, end) on `device` (grown by doubling: streams run long)."""
+        tables = self._tables
+        if tables is None or tables[0].device != device or end > tables[0].shape[0]:
             size = self.size
             while size < end:
                 size *= 2
-            self._build(size, device)
-        return self._cos, self._sin
+            tables = self._build(size, device)
+        return tables
+
+    def table(self, end: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+        """cos/sin tables covering positions [0, end) on `device`."""
+        cos, sin, _ = self._covering(end, device)
+        return cos, sin
 
     def forward(self, start: int, length: int, positions: torch.Tensor | None, device: torch.device):
         """cos/signed_sin rows for contiguous positions (T, head_dim), or for an override (T or B, T, head_dim)."""
         end = start + length if positions is None else int(positions.max()) + 1
-        self.table(end, device)
+        cos, _, sin_signed = self._covering(end, device)
         if positions is None:
-            return self._cos[start:end], self._sin_signed[start:end]
-        return self._cos[positions], self._sin_signed[positions]
+            return cos[start:end], sin_signed[start:end]
+        return cos[positions], sin_signed[positions]
 
 
 def signed_sin(sin: torch.Tensor) -> torch.Tensor:
@@ -535,7 +541,7 @@ class DoeTransformer(nn.Module):
         (bfloat16), with fp32 accumulation in the kernel; norms, attention, the residual stream, the KV cache
         and the logits keep the model's dtype. None = off. Needs the decode layout (set_decode_layout)."""
         if dtype is not None and not dtype.is_floating_point:
-            raise ValueError(f"chunk dtype must be a floating dtype or None, got {dtype}")
+            raise ValueError(f"prefill dtype must be a floating dtype or None, got {dtype}")
         self.prefill_dtype = dtype
         return self
 

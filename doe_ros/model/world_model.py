@@ -323,7 +323,8 @@ class DoeWorldModel:
 
         The live context is locked only while it is brought to `frames` and forked: the frames are generated
         in the fork, so other calls (a planner on the next camera frame) run meanwhile instead of waiting
-        seconds; the transformer's forward is safe to run from two threads (per-call state only).
+        seconds. The transformer's forward may run in two threads at once: its state is per call, except the
+        RoPE table (only ever grown, same values) and the bf16 weight copies (rebuilt whole, then swapped in).
         """
         actions = np.asarray(actions, dtype=np.float64)
         if actions.ndim != 2 or actions.shape[1] != 3 or len(actions) == 0 or not np.all(np.isfinite(actions)):

@@ -100,9 +100,8 @@ def load_model(path: Path, device: str, dtype: str, prefill_dtype: str = "auto")
     """DoeWorldModel.from_pretrained with one UserError naming the folder for any failure."""
     import torch
 
-    from doe_ros.model.world_model import DoeWorldModel
-
     from doe_ros.model.transformer import prefill_dtype_from_name
+    from doe_ros.model.world_model import DoeWorldModel
 
     torch_dtype = None if DTYPES[dtype] is None else getattr(torch, DTYPES[dtype])
     prefill = prefill_dtype_from_name(prefill_dtype)
