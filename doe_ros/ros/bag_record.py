@@ -197,10 +197,12 @@ class BagRecorder:
         self._subscriptions.append(sub)
         self.node.get_logger().info(f"recording {topic} ({msgtype}, {len(profiles)} publisher(s))")
 
-    def _shutdown_io(self) -> _WriterThread | None:
+    def _shutdown_io(self, drain: bool = False) -> _WriterThread | None:
         self._stop.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(5)
+        if drain:
+            self._drain()
         for sub in self._subscriptions:
             self.node.destroy_subscription(sub)
         self._subscriptions.clear()
@@ -208,9 +210,27 @@ class BagRecorder:
             writer, self._writer = self._writer, None
         return writer
 
+    def _drain(self) -> None:
+        """Write the messages the subscriptions already hold but the executor has not delivered yet: a
+        SIGINT right after the last message arrived used to drop it (test_bag_tools: 3 of 5 recorded).
+        Takes as the executor does; a message is taken once, whichever thread gets it."""
+        from rclpy.exceptions import InvalidHandle
+
+        for sub in self._subscriptions:
+            while True:
+                try:
+                    with sub.handle:
+                        taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                except InvalidHandle:  # destroyed meanwhile: nothing left to take
+                    break
+                if taken is None:
+                    break
+                sub.callback(*taken)  # on_raw(data, info)
+
     def stop(self) -> dict[str, int]:
-        """Unsubscribe and finish the bag (metadata written); returns messages per topic."""
-        writer = self._shutdown_io()
+        """Take what is still pending, unsubscribe and finish the bag (metadata written); returns messages
+        per topic."""
+        writer = self._shutdown_io(drain=True)
         if writer is not None:
             try:
                 writer.close()

@@ -306,6 +306,35 @@ def test_cli_play_loop_stops_cleanly_on_sigterm(ros, wait_for, tmp_path):
     assert "played" in stdout and "Traceback" not in stderr and "terminate called" not in stderr
 
 
+def test_stop_writes_messages_the_executor_has_not_delivered_yet(ros, wait_for, tmp_path):
+    # The recorder's node is never spun: its subscription holds the messages until stop() takes them.
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile
+    from std_msgs.msg import String
+
+    pub = ros.node("talker").create_publisher(String, "/held", QoSProfile(depth=10))
+    idle = Node("idle_recorder", context=ros.context)
+    try:
+        recorder = BagRecorder(idle, tmp_path / "held", ["/held"]).start()
+        assert recorder.wait_ready(10), recorder.missing
+        assert wait_for(lambda: pub.get_subscription_count() > 0, 10)
+        for i in range(5):
+            pub.publish(String(data=f"m{i}"))
+        assert pub.wait_for_all_acked(rclpy.duration.Duration(seconds=10))
+        assert recorder.stop() == {"/held": 5}
+    finally:
+        idle.destroy_node()
+    assert [deserialize(m.data) for m in read_messages(tmp_path / "held")] == [f"m{i}" for i in range(5)]
+
+
+def deserialize(data: bytes) -> str:
+    from rclpy.serialization import deserialize_message
+    from std_msgs.msg import String
+
+    return deserialize_message(data, String).data
+
+
 def test_cli_record_subprocess_stops_cleanly_on_sigint(ros, wait_for, tmp_path):
     from rclpy.qos import DurabilityPolicy, QoSProfile
     from std_msgs.msg import String
