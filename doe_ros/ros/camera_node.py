@@ -183,6 +183,7 @@ class CameraNode(Node, metaclass=ABCMeta):
 
     def _work(self) -> None:
         """The inference worker: jobs first, then the newest frame; at most `max_rate` frames a second."""
+        self.session.use_threads()
         next_start = 0.0
         while not self._stop.is_set():
             self._wake.wait()

@@ -207,8 +207,7 @@ class DriveSession:
 
     def __init__(self, config: SessionConfig):
         self.config = config
-        self._threaded = threading.local()  # which threads got config.num_threads (see _using_model)
-        self._use_threads()
+        self.use_threads()
         self.model_path = resolve_model_path(config.model_path)
         self.model = load_model(self.model_path, config.device, config.dtype, config.prefill_dtype)
         self.model_name = self.model_path.name
@@ -333,7 +332,7 @@ class DriveSession:
         if entry.description is not None:
             self._count("describe_hits")
             return entry.description
-        with self._using_model():
+        with self._model_lock:
             if entry.description is None:
                 frames = self._frames(entry)
                 entry.description = self.model.describe(frames)
@@ -350,7 +349,7 @@ class DriveSession:
         if entry.plan is not None:
             self._count("plan_hits")
             return entry.plan
-        with self._using_model():
+        with self._model_lock:
             if entry.plan is None:
                 reason = self.config.plan_reasoning
                 if reason:
@@ -373,12 +372,10 @@ class DriveSession:
             return cached
         # Not under the model lock: the model locks its live context only to fork it and generates the
         # frames in the fork, so the planner and perception keep answering during the seconds this takes.
-        self._use_threads()
-        cached = list(self.model.imagine(self._frames(entry), actions))
-        with self._state:
-            entry.imagined.setdefault(action_key, cached)  # a concurrent call for the same key: first wins
-            self.stats.imagine_calls += 1
-            return entry.imagined[action_key]
+        imagined = list(self.model.imagine(self._frames(entry), actions))
+        self._count("imagine_calls")
+        with self._state:  # a concurrent call for the same key: the first one stays
+            return entry.imagined.setdefault(action_key, imagined)
 
     def answer(self, question: str, key: int | None = None) -> str:
         """Answer a question about frame `key` (default: the newest frame); UserError before any frame."""
@@ -388,7 +385,7 @@ class DriveSession:
                     raise UserError("no camera frame received yet; cannot answer a question about the scene")
                 key = next(reversed(self._entries))
         entry = self._entry(key)
-        with self._using_model():
+        with self._model_lock:
             text = self.model.answer(self._frames(entry), question)
             self._count("answer_calls")
         return text
@@ -405,26 +402,18 @@ class DriveSession:
         """Change the shared model's sampling settings (e.g. describe_temperature); applies to later calls."""
         if not changes:
             return
-        with self._using_model():
+        with self._model_lock:
             config = self.model.config
             self.model.config = config.with_changes(sampling=replace(config.sampling, **changes))
 
-    @contextmanager
-    def _using_model(self) -> Iterator[None]:
-        """Hold the model lock, in a thread that runs torch with the session's thread count."""
-        with self._model_lock:
-            self._use_threads()
-            yield
-
-    def _use_threads(self) -> None:
-        """Apply `num_threads` to the calling thread once. OpenMP keeps the count per thread: a count set in
-        the constructor's thread does not reach the node workers, which start with OMP_NUM_THREADS (or all
-        cores) instead."""
-        if self.config.num_threads > 0 and not getattr(self._threaded, "done", False):
+    def use_threads(self) -> None:
+        """Give the calling thread the session's torch thread count (`num_threads`); call it once in every
+        thread that runs the model. OpenMP keeps the count per thread: one set in the constructor's thread
+        does not reach the node workers, which start with OMP_NUM_THREADS (or all cores) instead."""
+        if self.config.num_threads > 0:
             import torch
 
             torch.set_num_threads(self.config.num_threads)
-            self._threaded.done = True
 
     def snapshot(self) -> dict[str, int]:
         """A copy of the sharing counters."""
