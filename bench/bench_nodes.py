@@ -136,7 +136,8 @@ def model_call_means(before: dict, after: dict) -> dict:
 
 def run(model: Path, duration: float, warmup: float, rate: float, history: int, horizon: int,
         hw: tuple[int, int], frames: list[np.ndarray] | None = None, node_names: tuple[str, ...] = NODE_NAMES,
-        plan_reasoning: bool = True, threads: int = 1, prefill_dtype: str = "auto") -> dict:
+        plan_reasoning: bool = True, threads: int = 1, prefill_dtype: str = "auto",
+        fresh_frame_wait: float | None = None) -> dict:
     """The benchmark itself; returns the JSON report."""
     import rclpy
     from rclpy.context import Context
@@ -165,7 +166,8 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         nodes = create_nodes(context=context, classes=classes, parameter_overrides=[
             Parameter("model_path", value=str(model)), Parameter("history_frames", value=int(history)),
             Parameter("horizon", value=int(horizon)), Parameter("plan_reasoning", value=bool(plan_reasoning)),
-            Parameter("num_threads", value=int(threads)), Parameter("prefill_dtype", value=prefill_dtype)])
+            Parameter("num_threads", value=int(threads)), Parameter("prefill_dtype", value=prefill_dtype),
+            *([] if fresh_frame_wait is None else [Parameter("fresh_frame_wait", value=float(fresh_frame_wait))])])
         load_s = time.monotonic() - t_load
         for node in nodes:
             executor.add_node(node)
@@ -202,7 +204,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             "predictor_horizon": horizon, "published_frames": published,
             "rss_mib_after_warmup": round(rss0 / 2**20, 1), "rss_mib_end": round(rss1 / 2**20, 1),
             "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2), "rss_mib_trace": rss_trace,
-            "num_threads": int(threads), "prefill_dtype": prefill_dtype, "nodes": {}, "session": nodes[0].session.snapshot(),
+            "num_threads": int(threads), "prefill_dtype": prefill_dtype, "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value, "nodes": {}, "session": nodes[0].session.snapshot(),
             "model_calls": model_call_means(totals0, dict(model.totals)),
         }
         for node in nodes:
@@ -251,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="num_threads parameter: torch CPU threads of the process (0 = torch's default)")
     p.add_argument("--prefill-dtype", default="auto", choices=PREFILL_DTYPE_NAMES,
                    help="prefill_dtype parameter (auto: bf16 matmuls in prefills on a CPU with native bf16)")
+    p.add_argument("--fresh-frame-wait", type=float,
+                   help="fresh_frame_wait parameter (s; 0: always run on the frame that waited; default: the node's)")
     p.add_argument("--json", type=Path, help="write the report here")
     a = p.parse_args(argv)
     from doe_ros.resources import find_resource
@@ -268,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         model = make_model(a.config, Path(tmp)) if a.config else (a.model or resolve_model_path(""))
         report = run(model, a.duration, a.warmup, a.rate, a.history, a.horizon, tuple(a.size), frames, names,
-                     a.plan_reasoning == "true", a.threads, a.prefill_dtype)
+                     a.plan_reasoning == "true", a.threads, a.prefill_dtype, a.fresh_frame_wait)
     text = json.dumps(report, indent=2)
     print(text)
     if a.json:

@@ -18,6 +18,7 @@
     image_topic: camera/front/image_raw   # + camera/front/image_raw/compressed (image_transport)
     odom_topic: odom
     max_rate: 0.0                  # Hz, 0 = every frame the model can keep up with
+    fresh_frame_wait: 0.05         # s; wait for the next frame rather than run on a stale one (0 = off)
     diagnostic_updater:
       period: 1.0                  # s between /diagnostics messages
 

@@ -46,6 +46,34 @@ SHUTDOWN_WAIT_S = 60.0  # longest destroy_node waits for an inference in flight
 # per message. With a fast (small) model that starved the camera callbacks (test_overload: 46% of a 30 Hz
 # stream received instead of all); at 1 ms the executor keeps up.
 GIL_SWITCH_S = 0.001
+ARRIVALS_KEPT = 9  # camera arrival times kept for the period estimate (the median of their 8 intervals)
+
+
+class ArrivalClock:
+    """When the next camera frame is due: the last arrival plus the median of the recent intervals."""
+
+    def __init__(self) -> None:
+        self._times: deque[float] = deque(maxlen=ARRIVALS_KEPT)
+
+    def add(self, t: float) -> None:
+        """Record an arrival (monotonic seconds)."""
+        self._times.append(t)
+
+    def next_due(self) -> tuple[float, float] | None:
+        """(expected arrival of the next frame in monotonic seconds, the period), or None before 3 arrivals."""
+        times = list(self._times)
+        if len(times) < 3:
+            return None
+        period = sorted(b - a for a, b in zip(times, times[1:]))[(len(times) - 1) // 2]
+        return times[-1] + period, period
+
+
+def worth_waiting(age: float, wait: float, cap: float) -> bool:
+    """Whether a worker should wait `wait` s for the next camera frame instead of running on one that is
+    `age` s old. Waiting delays this output by `wait` but makes its input `age` younger; with outputs a
+    model call C apart, the newest output's input is on average younger when wait < 2 * age (cycle C + wait,
+    each output C old when published, vs cycle C, each age + C old). `cap` bounds the wait (slow cameras)."""
+    return 0 < wait < min(2 * age, cap)
 
 
 class LatestSlot:
@@ -115,6 +143,7 @@ class CameraNode(Node, metaclass=ABCMeta):
         self.counters = FrameCounters()
         self.latency = LatencyStats()
         self._slot = LatestSlot()
+        self._arrivals = ArrivalClock()
         self._warn = ThrottledLog()
         self._last_stamp_ns: int | None = None
         self._wake = threading.Event()  # a frame or a job arrived
@@ -132,6 +161,7 @@ class CameraNode(Node, metaclass=ABCMeta):
         self.create_subscription(Odometry, self.get_parameter("odom_topic").value, self._on_odom, ODOM_QOS, callback_group=input_group)
         max_rate = float(self.get_parameter("max_rate").value)
         self._period = 1.0 / max_rate if max_rate > 0 else 0.0
+        self._fresh_wait = float(self.get_parameter("fresh_frame_wait").value)
         self._worker = threading.Thread(target=self._work, name=f"{self.get_name()}_inference", daemon=True)
         if sys.getswitchinterval() > GIL_SWITCH_S:  # process-wide; only ever lowered
             sys.setswitchinterval(GIL_SWITCH_S)
@@ -168,6 +198,7 @@ class CameraNode(Node, metaclass=ABCMeta):
 
     def _store(self, msg: Any, convert: Any) -> None:
         received = time.monotonic()
+        self._arrivals.add(received)
         self.counters.bump("received")
         if self._slot.put((msg, convert, received)):
             self.counters.bump("dropped")
@@ -199,9 +230,35 @@ class CameraNode(Node, metaclass=ABCMeta):
             if self._period and self._stop.wait(max(0.0, next_start - time.monotonic())):
                 break  # closing while pacing
             item = self._slot.take()
+            if item is not None and self._fresh_wait > 0:
+                item = self._fresher(item)
             if item is not None:
                 next_start = time.monotonic() + self._period
                 self._run(*item)
+
+    def _fresher(self, item: tuple) -> tuple:
+        """`item` (a frame that waited in the slot while the model was busy), or the camera's next frame
+        when that is due soon enough to be worth waiting for (`worth_waiting`, at most `fresh_frame_wait`).
+        The frame given up counts as dropped."""
+        now = time.monotonic()
+        estimate = self._arrivals.next_due()
+        if estimate is None:
+            return item
+        due, period = estimate
+        if not worth_waiting(now - item[2], due - now, self._fresh_wait):
+            return item
+        deadline = due + 0.5 * period  # a camera's jitter is fine; a stalled camera is not waited for
+        while not self._stop.is_set() and (left := deadline - time.monotonic()) > 0:
+            self._wake.wait(left)
+            self._wake.clear()
+            newer = self._slot.take()
+            if newer is not None:
+                self.counters.bump("dropped")
+                item = newer
+                break
+        if self._jobs:
+            self._wake.set()  # a job came meanwhile: the main loop runs it after this frame
+        return item
 
     def _run(self, msg: Any, convert: Any, received: float) -> None:
         try:

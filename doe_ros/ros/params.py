@@ -29,6 +29,7 @@ FRAME_ID_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_./-]*$")
 MAX_HISTORY_FRAMES = 16
 MAX_HORIZON = 12  # 6 s of 0.5 s waypoints
 MAX_TOP_K = 65536  # the largest vocabulary (Chameleon)
+FRESH_FRAME_WAIT_S = 0.05  # fresh_frame_wait's default: at most 1.5 periods of a 30 Hz camera
 
 
 def _topic(value: Value) -> str | None:
@@ -156,6 +157,12 @@ CAMERA = [
     ParamSpec("image_topic", "camera/front/image_raw", "camera image topic (its '/compressed' sub-topic is also read)", read_only=True, check=_topic),
     ParamSpec("odom_topic", "odom", "odometry of the ego vehicle, for the history's ego motion", read_only=True, check=_topic),
     ParamSpec("max_rate", 0.0, "most inferences per second (0 = as fast as frames arrive and the model allows)", (0.0, 100.0), read_only=True),
+    ParamSpec(
+        "fresh_frame_wait", FRESH_FRAME_WAIT_S,
+        "longest wait (s) for the camera's next frame instead of one that waited while the model was busy, "
+        "taken when it makes outputs fresher on average (0 = always the waiting frame)",
+        (0.0, 1.0), read_only=True,
+    ),
     ParamSpec("diagnostic_updater.period", 1.0, "seconds between /diagnostics messages", (0.1, 60.0)),
 ]
 
