@@ -406,8 +406,10 @@ def image_block_codes(ids: list[int], layout: "VocabLayout", unit: int = 1) -> t
 
 @torch.inference_mode()
 def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, masks: VocabMasks,
-                mask_ids: list[int], value_mean: bool = False, prefix: Sequence[int] = ()) -> list[int]:
-    """Waypoint 1 under `PlanGrammar` (after `prefix`, a plan prompt not yet fed, if given), then
+                mask_ids: list[int], value_mean: bool = False, prefix: Sequence[int] = (),
+                boa_fed: bool = False) -> list[int]:
+    """Waypoint 1 under `PlanGrammar` (after `prefix`, a plan prompt not yet fed, if given; with `boa_fed`
+    the cache ends with BOA already and `logits` are the next token's, at least over the xy bins), then
     `[yaw, EOA] + mask_ids + [SEP]` in one forward pass (yaw is the last sampled token of waypoint 1).
 
     The logits at EOA and all masks but the last (the reference's
@@ -418,7 +420,12 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
     """
     lay = masks.layout
     spec = SampleSpec(value_mean=value_mean)
-    wp1, _ = generate(model, cache, logits, PlanGrammar(masks), spec, feed_last=False, prefix=prefix)
+    grammar = PlanGrammar(masks)
+    if boa_fed:
+        grammar.advance(lay.boa)
+    wp1, _ = generate(model, cache, logits, grammar, spec, feed_last=False, prefix=prefix)
+    if boa_fed:
+        wp1 = [lay.boa, *wp1]
     # yaw and EOA of waypoint 1 are not in the cache yet: they go in the same pass as the masks
     chunk = [*wp1[-2:], *mask_ids, lay.sep]
     x = torch.tensor([chunk], dtype=torch.long, device=model.lm_head.weight.device)

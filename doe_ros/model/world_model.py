@@ -7,6 +7,12 @@ ego_motion, or the model's own planned waypoint when that is None) and f5's imag
 re-encoded. Frames the cache holds past the call's shared prefix (an in-between camera frame) are
 truncated away, with the plan block before them. Task suffixes (description, answer, plan) are fed after
 the tip and truncated back, imagine runs in a fork, so generated tokens never pollute the live context.
+
+Every frame's plan block starts with the same tokens (plan prompt, BOA), whatever the ego motion written
+after them, so they are fed in the frame's own prefill and held after its image (`ContextStream.plan_prefix`):
+a plan straight from the image starts from their logits (one forward pass fewer), the next frame's prefill
+continues after them, and a task that needs the tip right after the image (describe, answer, reasoned plan,
+imagine) drops them first.
 """
 
 from __future__ import annotations
@@ -94,6 +100,8 @@ class ContextStream:
     frames: list[FrameEntry] = field(default_factory=list)
     bos_kv: list[tuple[torch.Tensor, torch.Tensor]] | None = None  # BOS's un-rotated K/V per layer
     stash: TailStash | None = None
+    plan_prefix: list[int] = field(default_factory=list)  # the tip frame's plan prefix held after its image
+    prefix_logits: torch.Tensor | None = None  # after it: the logits of waypoint 1's x (the xy bins only)
 
     @property
     def stamps(self) -> list[int]:
@@ -109,11 +117,18 @@ class ContextStream:
         """The stash if it holds frame `stamp_ns` for exactly the cache's tip (used up); else None (kept:
         another frame goes here first, the stashed one may come back after it)."""
         stash = self.stash
+        tip = self.cache.position - len(self.plan_prefix)  # the stash starts with the whole plan block
         if stash is None or stash.entry.stamp_ns != stamp_ns or not self.frames \
-                or stash.prev_stamp != self.pending.stamp_ns or stash.position != self.cache.position:
+                or stash.prev_stamp != self.pending.stamp_ns or stash.position != tip:
             return None
         self.stash = None
         return stash
+
+    def drop_plan_prefix(self) -> None:
+        """Truncate the held plan prefix: the tip is right after the last image again."""
+        if self.plan_prefix:
+            self.cache.truncate(self.cache.length - len(self.plan_prefix))
+        self.plan_prefix, self.prefix_logits = [], None
 
 
 @dataclass
@@ -270,6 +285,7 @@ class DoeWorldModel:
             stats = self._begin("describe")
             entry = self._sync(frames, stats)
             t0 = time.perf_counter()
+            self.stream.drop_plan_prefix()
             tip = self.stream.cache.length
             try:
                 ids = self._description(entry, stats)
@@ -287,6 +303,7 @@ class DoeWorldModel:
             stats = self._begin("answer")
             entry = self._sync(frames, stats)
             t0 = time.perf_counter()
+            self.stream.drop_plan_prefix()
             tip = self.stream.cache.length
             try:
                 self._description(entry, stats)
@@ -333,6 +350,7 @@ class DoeWorldModel:
             stats = self._begin("imagine")
             entry = self._sync(frames, stats)
             cache = self.stream.cache.fork()  # what-if: the live context stays untouched
+            cache.truncate(cache.length - len(self.stream.plan_prefix))  # the fork's tip: the image
             config, gen = self.config, self._generator(entry, "imagine")
         t0 = time.perf_counter()
         s, h_w = config.sampling, config.grid
@@ -450,6 +468,7 @@ class DoeWorldModel:
                                b.image_block_ids(codes) + [self.layout.sep])
         ids = entry.prompt_ids + entry.image_ids
         if not st.frames:
+            st.drop_plan_prefix()
             st.cache.reset()
             feed(self.transformer, st.cache, [self.layout.bos])
             # BOS sits at position 0, so its cached keys are un-rotated: keep them to re-place BOS on trims
@@ -467,13 +486,20 @@ class DoeWorldModel:
             prev.plan_ids = b.prompt_ids(self.config.prompts.plan) + b.plan_block_ids(first)
             ids = prev.plan_ids + ids  # one prefill for the previous plan block and this image
         if stash is not None and stash.plan_ids == prev.plan_ids:  # ... after the same ego motion
+            stats.tokens_reused += len(ids) - len(st.plan_prefix)  # the held prefix counted as reused already
+            st.drop_plan_prefix()  # the stashed span holds the whole plan block
             st.cache.append_span(stash.kv)
             stats.frames_restored += 1
-            stats.tokens_reused += len(ids)
         else:
-            feed(self.transformer, st.cache, ids)
+            prefix = self._plan_prefix_ids()
+            held = len(st.plan_prefix)  # tokens of the previous frame's plan block already in the cache
+            if ids[:held] != st.plan_prefix:  # an internal inconsistency, never the input's fault
+                raise RuntimeError(f"held plan prefix {st.plan_prefix} does not start the plan block {ids[:held]}")
+            # ... and this frame's plan prefix, in the same pass: its logits are waypoint 1's x
+            st.prefix_logits = feed(self.transformer, st.cache, ids[held:] + prefix, self.layout.number_ids())
+            st.plan_prefix = prefix
             stats.frames_encoded += 1
-            stats.tokens_encoded += len(ids)
+            stats.tokens_encoded += len(ids) - held + len(prefix)
         st.frames.append(entry)
 
     def _drop_tail(self, n_frames: int) -> None:
@@ -494,6 +520,7 @@ class DoeWorldModel:
             n = len(last.plan_ids) + len(first_dropped.prompt_ids) + len(first_dropped.image_ids)
             st.stash = TailStash(last.stamp_ns, position, list(last.plan_ids), first_dropped,
                                  cache.copy_span(end, end + n))
+        st.drop_plan_prefix()  # at the tip: it goes with the tail
         cache.truncate(end)
         last.plan_ids = None
         st.frames = kept
@@ -518,6 +545,7 @@ class DoeWorldModel:
         """Re-encode the kept frames from a fresh BOS (positions restart at 0)."""
         st = self.stream
         b = self.builder
+        st.drop_plan_prefix()
         st.cache.reset()
         ids = [self.layout.bos]
         for i, f in enumerate(st.frames):
@@ -534,7 +562,7 @@ class DoeWorldModel:
         ids = [self.layout.bos]
         for f in self.stream.frames:
             ids += f.ids
-        return ids
+        return ids + self.stream.plan_prefix
 
     # ------------------------------------------------------------------ task pieces (run at the tip)
     def _feed_task(self, ids: list[int], stats: CallStats) -> torch.Tensor:
@@ -563,6 +591,8 @@ class DoeWorldModel:
         cached = entry.plan if reason else entry.direct_plan
         if cached is not None:
             return cached
+        if reason:
+            self.stream.drop_plan_prefix()  # the description follows the image
         cache = self.stream.cache
         tip = cache.length
         try:
@@ -591,13 +621,24 @@ class DoeWorldModel:
         return plan
 
     def _plan_block(self, stats: CallStats) -> np.ndarray:
-        """Feed the plan prompt at the cache tip and decode one plan block -> (p, 3) encoded waypoints."""
-        prompt = self.builder.prompt_ids(self.config.prompts.plan)
-        stats.tokens_prompt += len(prompt)
-        ids = decode_plan(self.transformer, self.stream.cache, None, self.masks, self.builder.mask_ids(),
-                          value_mean=self.config.sampling.plan_value_mean, prefix=prompt)
+        """Decode one plan block at the cache tip -> (p, 3) encoded waypoints: after the held plan prefix
+        (its logits are known), else after feeding the plan prompt."""
+        st = self.stream
+        value_mean = self.config.sampling.plan_value_mean
+        if st.plan_prefix:  # held at the tip (a task that feeds after the image drops it first)
+            ids = decode_plan(self.transformer, st.cache, st.prefix_logits, self.masks, self.builder.mask_ids(),
+                              value_mean=value_mean, boa_fed=True)
+        else:
+            prompt = self.builder.prompt_ids(self.config.prompts.plan)
+            stats.tokens_prompt += len(prompt)
+            ids = decode_plan(self.transformer, st.cache, None, self.masks, self.builder.mask_ids(),
+                              value_mean=value_mean, prefix=prompt)
         stats.tokens_generated += len(ids)
         return self.action.decode_plan(ids)
+
+    def _plan_prefix_ids(self) -> list[int]:
+        """The tokens every plan block starts with: the plan prompt turn and BOA."""
+        return self.builder.prompt_ids(self.config.prompts.plan) + [self.layout.boa]
 
     # ------------------------------------------------------------------ helpers
     def _generator(self, entry: FrameEntry, task: str) -> torch.Generator:

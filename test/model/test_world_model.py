@@ -113,7 +113,9 @@ def test_streaming_encodes_only_the_new_frame(model):
     kept = model.stream.frames[:4]  # BOS + f1..f4 were reused; f4's plan block is new
     plan_block = len(kept[-1].plan_ids)
     assert s.tokens_reused == 1 + sum(f.length for f in kept) - plan_block
-    assert s.tokens_encoded == plan_block + model.stream.frames[4].length
+    # + f5's plan prefix, fed with its image (the reasoned plan then dropped it: its description follows the image)
+    assert s.tokens_encoded == plan_block + model.stream.frames[4].length + len(model._plan_prefix_ids())
+    assert model.stream.plan_prefix == []
     assert model.stream.stamps == [f.stamp_ns for f in frames[1:6]]
     assert model.stream.cache.length == len(model._live_ids())
     assert f4_image > 0
@@ -272,14 +274,35 @@ def test_direct_plan_generates_no_text_and_leaves_the_context(model):
     assert plan.shape == (TINY.horizon, 3) and np.all(np.isfinite(plan))
     assert s.tokens_generated == 5 * TINY.horizon  # the plan block only: no description, no action text
     assert entry.description_ids is None and entry.action_ids is None and entry.first_wp is not None
-    n = len(model.builder.prompt_ids(TINY.prompts.plan))
-    assert s.tokens_prompt == n
+    # the plan prompt and BOA were fed with the image (the held plan prefix): the plan starts from their logits
+    assert s.tokens_prompt == 0 and model.stream.plan_prefix == model._plan_prefix_ids()
     before = model.next_token_logits()
     assert np.array_equal(model.plan(frames, reason=False), plan) and model.last_stats.tokens_generated == 0
     assert torch.equal(model.next_token_logits(), before)
     assert model.stream.cache.length > length  # the new frame joined the context, the plan turn did not
     model.plan(frames)  # the reasoned plan is its own (cached separately), with its text turns
     assert model.last_stats.tokens_generated > 5 * TINY.horizon
+
+
+def test_held_plan_prefix_plans_like_a_fed_plan_prompt(model):
+    """A direct plan from the held plan prefix's logits equals one that feeds the plan prompt itself, and the
+    next frame's prefill continuing after the held prefix gives the same context as one that feeds it whole."""
+    frames = make_frames(4, seed=12)
+    model.reset()
+    held = model.plan(frames[:3], reason=False)
+    tip = model.stream.frames[-1]
+    model.stream.drop_plan_prefix()
+    tip.direct_plan = tip.first_wp = None
+    fed = model.plan(frames[:3], reason=False)
+    assert model.last_stats.tokens_prompt == len(model.builder.prompt_ids(TINY.prompts.plan))
+    np.testing.assert_allclose(fed, held, atol=1e-6)
+    model.plan(frames, reason=False)  # f3 after f2, whose plan prefix is not held (dropped above)
+    dropped = model.next_token_logits()
+    model.reset()
+    model.plan(frames[:3], reason=False)
+    model.plan(frames, reason=False)  # f3 after f2's held prefix
+    torch.testing.assert_close(model.next_token_logits(), dropped, atol=1e-4, rtol=1e-4)
+    assert model.stream.cache.length == len(model._live_ids())
 
 
 def test_unknown_ego_motion_uses_the_planned_first_waypoint(model):
