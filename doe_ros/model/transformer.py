@@ -212,7 +212,7 @@ class ForwardContext(NamedTuple):
     sin_signed: torch.Tensor  # see signed_sin
     cache: KVCache | None
     start: int  # cache slot of the first new token
-    mask: torch.Tensor | None  # boolean (T, start + T) for a chunk after cached tokens, else None
+    mask: torch.Tensor | None  # additive (T, start + T) for a chunk after cached tokens, else None
     causal: bool
     lowp: torch.dtype | None  # run the fused linears in this dtype (DoeTransformer.prefill_dtype), else None
 
@@ -471,7 +471,8 @@ class DoeTransformer(nn.Module):
         cos, sin_signed = self.rotary(first, T, positions, x.device)
         mask = None
         if start > 0 and T > 1:  # a chunk after cached tokens: query i sees keys up to start + i
-            mask = torch.ones(T, start + T, dtype=torch.bool, device=x.device).tril(diagonal=start)
+            # additive (0 / -inf), which SDPA's CPU kernel takes as is (a boolean mask it converts per layer)
+            mask = torch.full((T, start + T), float("-inf"), dtype=x.dtype, device=x.device).triu_(start + 1)
         # rows (.., T, 1, D) broadcast over the heads of (B, T, heads, D); one query after the cache sees
         # every key, and with no earlier tokens a chunk is plain causal
         cos, sin_signed = cos.to(x.dtype).unsqueeze(-2), sin_signed.to(x.dtype).unsqueeze(-2)
