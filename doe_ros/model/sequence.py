@@ -198,6 +198,14 @@ class SequenceBuilder:
         """The plan answer `[BOA x y yaw EOA] + masks + SEP` for waypoint 1 = `first`."""
         return self.waypoint_ids(first) + self.mask_ids() + [self.layout.sep]
 
+    def plan_turn_ids(self, first: np.ndarray) -> list[int]:
+        """A context frame's plan turn: the plan prompt, then `plan_block_ids(first)`."""
+        return self.prompt_ids(self.config.prompts.plan) + self.plan_block_ids(first)
+
+    def plan_turn_prefix(self) -> list[int]:
+        """What every plan turn starts with, whatever its waypoint: the plan prompt and BOA."""
+        return self.prompt_ids(self.config.prompts.plan) + [self.layout.boa]
+
     def encode_blocks(self, plan: np.ndarray) -> np.ndarray:
         """(p, 3) cumulative poses -> (p, 3) values in the model's plan encoding."""
         plan = np.asarray(plan, dtype=np.float64).reshape(-1, 3)

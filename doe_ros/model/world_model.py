@@ -20,9 +20,10 @@ from __future__ import annotations
 import hashlib
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 import torch
@@ -124,10 +125,14 @@ class ContextStream:
         self.stash = None
         return stash
 
+    @property
+    def image_end(self) -> int:
+        """Cache length up to the end of the last image (before a held plan prefix)."""
+        return self.cache.length - len(self.plan_prefix)
+
     def drop_plan_prefix(self) -> None:
         """Truncate the held plan prefix: the tip is right after the last image again."""
-        if self.plan_prefix:
-            self.cache.truncate(self.cache.length - len(self.plan_prefix))
+        self.cache.truncate(self.image_end)
         self.plan_prefix, self.prefix_logits = [], None
 
 
@@ -285,12 +290,8 @@ class DoeWorldModel:
             stats = self._begin("describe")
             entry = self._sync(frames, stats)
             t0 = time.perf_counter()
-            self.stream.drop_plan_prefix()
-            tip = self.stream.cache.length
-            try:
+            with self._scratch(after_image=True):
                 ids = self._description(entry, stats)
-            finally:
-                self.stream.cache.truncate(tip)
             stats.task_ms = _ms(t0)
             self._end(stats)
             return self._text(ids)
@@ -303,9 +304,7 @@ class DoeWorldModel:
             stats = self._begin("answer")
             entry = self._sync(frames, stats)
             t0 = time.perf_counter()
-            self.stream.drop_plan_prefix()
-            tip = self.stream.cache.length
-            try:
+            with self._scratch(after_image=True):
                 self._description(entry, stats)
                 logits = self._feed_task(self.builder.encode_text(question.strip()) + [self.layout.sep], stats)
                 s = self.config.sampling
@@ -313,8 +312,6 @@ class DoeWorldModel:
                                        SampleSpec(s.answer_temperature, s.answer_top_k), s.max_text_tokens,
                                        self._generator(entry, "answer:" + question.strip()))
                 stats.tokens_generated += len(ids)
-            finally:
-                self.stream.cache.truncate(tip)
             stats.task_ms = _ms(t0)
             self._end(stats)
             return self._text(ids)
@@ -350,15 +347,14 @@ class DoeWorldModel:
             stats = self._begin("imagine")
             entry = self._sync(frames, stats)
             cache = self.stream.cache.fork()  # what-if: the live context stays untouched
-            cache.truncate(cache.length - len(self.stream.plan_prefix))  # the fork's tip: the image
+            cache.truncate(self.stream.image_end)  # the fork's tip: the image
             config, gen = self.config, self._generator(entry, "imagine")
         t0 = time.perf_counter()
         s, h_w = config.sampling, config.grid
         b = self.builder
         images = []
         for motion in poses_to_steps(actions):
-            ids = (b.prompt_ids(config.prompts.plan) + b.plan_block_ids(motion)
-                   + b.prompt_ids(b.draw_prompt(False)))
+            ids = b.plan_turn_ids(motion) + b.prompt_ids(b.draw_prompt(False))
             stats.tokens_prompt += len(ids)
             block, _ = generate_image(self.transformer, cache, None, self.masks, h_w[0], h_w[1],
                                       config.size_token_unit,
@@ -483,7 +479,7 @@ class DoeWorldModel:
                 if prev.first_wp is None:  # planned in the context frames' own format: no text turns
                     self._plan_tip(prev, stats, reason=False)
                 first = prev.first_wp
-            prev.plan_ids = b.prompt_ids(self.config.prompts.plan) + b.plan_block_ids(first)
+            prev.plan_ids = b.plan_turn_ids(first)
             ids = prev.plan_ids + ids  # one prefill for the previous plan block and this image
         if stash is not None and stash.plan_ids == prev.plan_ids:  # ... after the same ego motion
             stats.tokens_reused += len(ids) - len(st.plan_prefix)  # the held prefix counted as reused already
@@ -491,10 +487,8 @@ class DoeWorldModel:
             st.cache.append_span(stash.kv)
             stats.frames_restored += 1
         else:
-            prefix = self._plan_prefix_ids()
-            held = len(st.plan_prefix)  # tokens of the previous frame's plan block already in the cache
-            if ids[:held] != st.plan_prefix:  # an internal inconsistency, never the input's fault
-                raise RuntimeError(f"held plan prefix {st.plan_prefix} does not start the plan block {ids[:held]}")
+            prefix = b.plan_turn_prefix()
+            held = len(st.plan_prefix)  # the start of the previous frame's plan turn, already in the cache
             # ... and this frame's plan prefix, in the same pass: its logits are waypoint 1's x
             st.prefix_logits = feed(self.transformer, st.cache, ids[held:] + prefix, self.layout.number_ids())
             st.plan_prefix = prefix
@@ -591,11 +585,8 @@ class DoeWorldModel:
         cached = entry.plan if reason else entry.direct_plan
         if cached is not None:
             return cached
-        if reason:
-            self.stream.drop_plan_prefix()  # the description follows the image
         cache = self.stream.cache
-        tip = cache.length
-        try:
+        with self._scratch(after_image=reason):  # the description follows the image
             if reason:
                 self._description(entry, stats)
                 prompt = self.builder.prompt_ids(self.config.prompts.action)
@@ -609,8 +600,6 @@ class DoeWorldModel:
                         s.max_text_tokens, self._generator(entry, "action"))
                     stats.tokens_generated += len(entry.action_ids)
             values = self._plan_block(stats)
-        finally:
-            cache.truncate(tip)
         if reason or entry.first_wp is None:  # a reasoned plan, when there is one, is the executed motion
             entry.first_wp = values[0].copy()
         plan = self.builder.decode_blocks(values)
@@ -624,21 +613,26 @@ class DoeWorldModel:
         """Decode one plan block at the cache tip -> (p, 3) encoded waypoints: after the held plan prefix
         (its logits are known), else after feeding the plan prompt."""
         st = self.stream
-        value_mean = self.config.sampling.plan_value_mean
-        if st.plan_prefix:  # held at the tip (a task that feeds after the image drops it first)
-            ids = decode_plan(self.transformer, st.cache, st.prefix_logits, self.masks, self.builder.mask_ids(),
-                              value_mean=value_mean, boa_fed=True)
-        else:
-            prompt = self.builder.prompt_ids(self.config.prompts.plan)
-            stats.tokens_prompt += len(prompt)
-            ids = decode_plan(self.transformer, st.cache, None, self.masks, self.builder.mask_ids(),
-                              value_mean=value_mean, prefix=prompt)
+        held = bool(st.plan_prefix)  # at the tip (a task that feeds after the image drops it first)
+        prompt = [] if held else self.builder.prompt_ids(self.config.prompts.plan)
+        stats.tokens_prompt += len(prompt)
+        ids = decode_plan(self.transformer, st.cache, st.prefix_logits, self.masks, self.builder.mask_ids(),
+                          value_mean=self.config.sampling.plan_value_mean, prefix=prompt, boa_fed=held)
         stats.tokens_generated += len(ids)
         return self.action.decode_plan(ids)
 
-    def _plan_prefix_ids(self) -> list[int]:
-        """The tokens every plan block starts with: the plan prompt turn and BOA."""
-        return self.builder.prompt_ids(self.config.prompts.plan) + [self.layout.boa]
+    @contextmanager
+    def _scratch(self, after_image: bool) -> Iterator[None]:
+        """Task tokens fed inside are truncated after; `after_image`: the task's turns follow the image, so
+        the held plan prefix goes first."""
+        if after_image:
+            self.stream.drop_plan_prefix()
+        cache = self.stream.cache
+        tip = cache.length
+        try:
+            yield
+        finally:
+            cache.truncate(tip)
 
     # ------------------------------------------------------------------ helpers
     def _generator(self, entry: FrameEntry, task: str) -> torch.Generator:

@@ -114,7 +114,7 @@ def test_streaming_encodes_only_the_new_frame(model):
     plan_block = len(kept[-1].plan_ids)
     assert s.tokens_reused == 1 + sum(f.length for f in kept) - plan_block
     # + f5's plan prefix, fed with its image (the reasoned plan then dropped it: its description follows the image)
-    assert s.tokens_encoded == plan_block + model.stream.frames[4].length + len(model._plan_prefix_ids())
+    assert s.tokens_encoded == plan_block + model.stream.frames[4].length + len(model.builder.plan_turn_prefix())
     assert model.stream.plan_prefix == []
     assert model.stream.stamps == [f.stamp_ns for f in frames[1:6]]
     assert model.stream.cache.length == len(model._live_ids())
@@ -275,7 +275,7 @@ def test_direct_plan_generates_no_text_and_leaves_the_context(model):
     assert s.tokens_generated == 5 * TINY.horizon  # the plan block only: no description, no action text
     assert entry.description_ids is None and entry.action_ids is None and entry.first_wp is not None
     # the plan prompt and BOA were fed with the image (the held plan prefix): the plan starts from their logits
-    assert s.tokens_prompt == 0 and model.stream.plan_prefix == model._plan_prefix_ids()
+    assert s.tokens_prompt == 0 and model.stream.plan_prefix == model.builder.plan_turn_prefix()
     before = model.next_token_logits()
     assert np.array_equal(model.plan(frames, reason=False), plan) and model.last_stats.tokens_generated == 0
     assert torch.equal(model.next_token_logits(), before)
