@@ -123,18 +123,24 @@ class BagPlayer:
         if self._prepared:
             return self
         self._prepared = True
+        from rclpy.event_handler import PublisherEventCallbacks
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         from rosgraph_msgs.msg import Clock
 
         from doe_ros.ros.msgtypes import message_class, playback_qos
 
+        # No QoS event handlers: they are waitables of the node, and close() destroying them while an executor
+        # spins the node raced with its wait set (rclpy InvalidHandle in the spin thread, which then stopped:
+        # ~1 in 18 runs of test_play_options_*). The subscribers' side still warns of incompatible QoS.
+        events = PublisherEventCallbacks(use_default_callbacks=False)
         for plan in self.plans:
             cls = message_class(plan.msgtype)
-            self._publishers[plan.topic] = self.node.create_publisher(cls, plan.topic, playback_qos(plan.qos))
+            self._publishers[plan.topic] = self.node.create_publisher(cls, plan.topic, playback_qos(plan.qos),
+                                                                      event_callbacks=events)
         if self.options.clock:
             # ClockQoS as rosbag2 uses it: only the newest time matters
             qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT)
-            self._clock_pub = self.node.create_publisher(Clock, CLOCK_TOPIC, qos)
+            self._clock_pub = self.node.create_publisher(Clock, CLOCK_TOPIC, qos, event_callbacks=events)
         return self
 
     def start(self) -> BagPlayer:

@@ -256,7 +256,11 @@ def test_play_options_topics_offset_loop_and_clock(ros, wait_for, tmp_path):
     seen: list[str] = []
     options = PlayOptions(topics=("/doe/gt/description",), start_offset_s=0.1, loop=True, clock=True,
                           clock_hz=100.0, rate=4.0, match_timeout_s=10)
-    player = BagPlayer(bag.path, ros.node("player"), options, on_message=lambda m: seen.append(m.topic)).prepare()
+    player_node = ros.node("player")
+    node_waitables = list(player_node.waitables)  # the node's own (its /parameter_events publisher's)
+    player = BagPlayer(bag.path, player_node, options, on_message=lambda m: seen.append(m.topic)).prepare()
+    # nothing of the player's is in the spinning executor's wait set, so closing it mid-spin cannot race with it
+    assert list(player_node.waitables) == node_waitables
     assert wait_for(lambda: all(s.get_publisher_count() > 0 for s in subs), 10)
     with player:
         assert wait_for(lambda: player.loops >= 2, 20)
