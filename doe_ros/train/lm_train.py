@@ -91,7 +91,7 @@ class LMTrainConfig:
             raise UserError(f"lm train config: steps must be >= 1, got {self.steps}")
         if self.optim.total_steps != self.steps:
             # one source of truth for the schedule length
-            object.__setattr__(self, "optim", replace(self.optim, total_steps=self.steps))
+            object.__setattr__(self, "optim", _optim(replace, self.optim, total_steps=self.steps))
 
     def to_dict(self) -> dict:
         """Nested plain dict."""
@@ -105,7 +105,7 @@ class LMTrainConfig:
         if "optim" in d:
             o = dict(d["optim"])
             check_known(OptimConfig, o, "lm train config", prefix="optim.")
-            d["optim"] = OptimConfig(**o)
+            d["optim"] = _optim(OptimConfig, **o)
         if "data" in d:
             d["data"] = DataConfig.from_dict(d["data"])
         if "transformer" in d:
@@ -164,6 +164,14 @@ def resolve_checkpoint(path: str | Path) -> Path:
         raise UserError(f"resume: {path} is not a training checkpoint (no {STATE_FILE}); expected a "
                         f"checkpoint-NNNNNN folder or a run folder with a '{LATEST_FILE}' file")
     return path
+
+
+def _optim(make, *args, **kwargs) -> OptimConfig:
+    """An OptimConfig from `make` (OptimConfig or dataclasses.replace); a bad value is a UserError naming it."""
+    try:
+        return make(*args, **kwargs)
+    except ValueError as e:
+        raise UserError(f"lm train config: {e}") from None
 
 
 def save_checkpoint(run_dir: Path, model: DoeWorldModel, opt: torch.optim.Optimizer, step: int,

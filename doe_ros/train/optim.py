@@ -27,6 +27,10 @@ class OptimConfig:
     warmup_steps: int = 100
     total_steps: int = 1000
     grad_clip: float = 1.0  # max global grad norm; 0 disables clipping
+    # The total_steps of earlier plans of the same run, ascending: a run trained to 1800 steps and then
+    # resumed with total_steps 3600 has extended_from (1800,). Step s follows the cosine of the first length
+    # above s, so the learning rate jumps back up where an extension starts (a warm restart); () = one cosine.
+    extended_from: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.lr <= 0 or self.min_lr < 0 or self.min_lr > self.lr:
@@ -34,6 +38,11 @@ class OptimConfig:
         if self.warmup_steps < 0 or self.total_steps < 1:
             raise ValueError(f"optim: expected warmup_steps >= 0 and total_steps >= 1, got "
                              f"{self.warmup_steps} and {self.total_steps}")
+        lengths = tuple(int(n) for n in self.extended_from)  # a JSON config gives a list
+        object.__setattr__(self, "extended_from", lengths)
+        if any(not a < b for a, b in zip((0, *lengths), (*lengths, self.total_steps))):
+            raise ValueError(f"optim: extended_from must ascend strictly between 0 and total_steps "
+                             f"{self.total_steps}, got {list(lengths)}")
 
     def to_dict(self) -> dict:
         """Plain dict for the saved train config."""
@@ -74,10 +83,12 @@ def build_optimizer(model: nn.Module, cfg: OptimConfig) -> torch.optim.AdamW:
 
 
 def lr_at(step: int, cfg: OptimConfig) -> float:
-    """Learning rate of optimizer step `step` (0-based): linear warm-up to `lr`, cosine down to `min_lr`."""
+    """Learning rate of optimizer step `step` (0-based): linear warm-up to `lr`, cosine down to `min_lr` at
+    the end of the current plan (`extended_from`, then `total_steps`)."""
     if step < cfg.warmup_steps:
         return cfg.lr * (step + 1) / cfg.warmup_steps
-    span = max(1, cfg.total_steps - cfg.warmup_steps)
+    total = next((n for n in cfg.extended_from if step < n), cfg.total_steps)
+    span = max(1, total - cfg.warmup_steps)
     progress = min(1.0, (step - cfg.warmup_steps) / span)
     return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1.0 + math.cos(math.pi * progress))
 

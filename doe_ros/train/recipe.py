@@ -72,12 +72,14 @@ class RecipeConfig:
                        lm=LMTrainConfig(steps=100, global_batch=8, micro_batch=4,
                                         optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=20),
                                         eval_every=50, eval_examples=32, save_every=50, log_every=10))
-        if scale == "full":  # the shipped model: ~1.5 h on 2 CPU cores under torchrun (MODEL.md)
+        if scale == "full":  # the shipped model: about 3 h on 2 CPU cores under torchrun (MODEL.md)
             return cls(scale="full", train_episodes=100, heldout_episodes=10,
                        vq=VQTrainConfig(steps=1500, batch_size=8, lr=5e-4, min_lr=5e-5, warmup_steps=50,
                                         dead_code_steps=100, log_every=25, save_every=500),
+                       # trained to 1800 steps first, then resumed on to 3600 under the longer cosine
                        lm=LMTrainConfig(steps=3600, global_batch=8, micro_batch=1,
-                                        optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=100),
+                                        optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=100,
+                                                          total_steps=3600, extended_from=(1800,)),
                                         # context frames' plan blocks labelled too: obs -> plan on every
                                         # frame of every example, the planner's text-free path (paper eq. 6)
                                         data=DataConfig(mix=TaskMix(describe=0.3, qa=0.15, counterfactual=0.1,

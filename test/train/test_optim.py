@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -91,6 +92,26 @@ def test_schedule_warms_up_linearly_then_follows_a_cosine_to_min_lr():
     assert all(a >= b for a, b in zip(after, after[1:]))
 
 
+def test_an_extended_schedule_is_the_first_plan_then_the_longer_one():
+    # how the shipped model was made: trained to 1800 steps, then resumed with a 3600-step cosine
+    first = OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=100, total_steps=1800)
+    longer = replace(first, total_steps=3600)
+    extended = replace(longer, extended_from=[1800])  # a list, as a JSON config gives it
+    assert extended.extended_from == (1800,)
+    for step in (0, 99, 100, 900, 1799):
+        assert lr_at(step, extended) == lr_at(step, first)
+    for step in (1800, 1809, 2700, 3599, 3600):
+        assert lr_at(step, extended) == lr_at(step, longer)
+    assert lr_at(1799, extended) == pytest.approx(1e-4, rel=1e-4)
+    assert lr_at(1800, extended) == pytest.approx(5.70e-4, rel=1e-3)  # the warm restart
+
+
+@pytest.mark.parametrize("lengths", [(1800, 1800), (2000, 1800), (0,), (3600,), (4000,)])
+def test_extended_from_must_ascend_inside_the_run(lengths):
+    with pytest.raises(ValueError, match="extended_from"):
+        OptimConfig(total_steps=3600, extended_from=lengths)
+
+
 def test_optimizer_starts_at_the_schedules_first_lr():
     model, _ = _tiny_lm()
     cfg = OptimConfig(lr=1e-3, warmup_steps=4)
@@ -104,3 +125,14 @@ def test_optimizer_starts_at_the_schedules_first_lr():
 def test_bad_optim_configs_are_refused(kwargs):
     with pytest.raises(ValueError, match="optim"):
         OptimConfig(**kwargs)
+
+
+def test_a_bad_schedule_in_a_train_config_is_one_user_error():
+    from doe_ros.errors import UserError
+    from doe_ros.train.lm_train import LMTrainConfig
+
+    with pytest.raises(UserError, match="lr=-1"):
+        LMTrainConfig.from_dict({"optim": {"lr": -1}})
+    # --steps shorter than an extension the config names
+    with pytest.raises(UserError, match="extended_from"):
+        LMTrainConfig.from_dict({"steps": 1000, "optim": {"total_steps": 3600, "extended_from": [1800]}})

@@ -53,6 +53,16 @@ def test_shipped_folder_is_complete_and_within_budget(shipped):
     assert any(n.startswith("vq/") for n in names) and any(n.startswith("text/") for n in names)
 
 
+def test_shipped_model_records_the_full_preset(shipped):
+    # MODEL.md's reproduction command runs preset `full`: it must be the recipe this model was made by
+    import json
+
+    from doe_ros.train.recipe import RecipeConfig
+
+    made_by = json.loads((shipped / "recipe.json").read_text(encoding="utf-8"))
+    assert made_by == json.loads(json.dumps(RecipeConfig.preset("full").to_dict()))
+
+
 def test_shipped_model_is_the_trained_builtin(model):
     from doe_ros.model.config import DoeConfig
     from doe_ros.world.narrator import parse_facts
