@@ -136,7 +136,7 @@ def model_call_means(before: dict, after: dict) -> dict:
 
 def run(model: Path, duration: float, warmup: float, rate: float, history: int, horizon: int,
         hw: tuple[int, int], frames: list[np.ndarray] | None = None, node_names: tuple[str, ...] = NODE_NAMES,
-        plan_reasoning: bool = True, threads: int = 1, prefill_dtype: str = "auto",
+        plan_reasoning: bool = True, threads: int = 1, prefill_dtype: str = "auto", decode_weights: str = "auto",
         fresh_frame_wait: float | None = None) -> dict:
     """The benchmark itself; returns the JSON report."""
     import rclpy
@@ -167,6 +167,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             Parameter("model_path", value=str(model)), Parameter("history_frames", value=int(history)),
             Parameter("horizon", value=int(horizon)), Parameter("plan_reasoning", value=bool(plan_reasoning)),
             Parameter("num_threads", value=int(threads)), Parameter("prefill_dtype", value=prefill_dtype),
+            Parameter("decode_weights", value=decode_weights),
             *([] if fresh_frame_wait is None else [Parameter("fresh_frame_wait", value=float(fresh_frame_wait))])])
         load_s = time.monotonic() - t_load
         for node in nodes:
@@ -204,7 +205,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             "predictor_horizon": horizon, "published_frames": published,
             "rss_mib_after_warmup": round(rss0 / 2**20, 1), "rss_mib_end": round(rss1 / 2**20, 1),
             "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2), "rss_mib_trace": rss_trace,
-            "num_threads": int(threads), "prefill_dtype": prefill_dtype, "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value, "nodes": {}, "session": nodes[0].session.snapshot(),
+            "num_threads": int(threads), "prefill_dtype": prefill_dtype, "decode_weights": decode_weights, "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value, "nodes": {}, "session": nodes[0].session.snapshot(),
             "model_calls": model_call_means(totals0, dict(model.totals)),
         }
         for node in nodes:
@@ -232,7 +233,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
 
 def main(argv: list[str] | None = None) -> int:
     """Parse flags, run, print and optionally save the JSON report."""
-    from doe_ros.model.transformer import PREFILL_DTYPE_NAMES
+    from doe_ros.model.transformer import DECODE_WEIGHTS_NAMES, PREFILL_DTYPE_NAMES
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--model", type=Path, help="checkpoint folder (default: the shipped built-in model)")
@@ -253,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="num_threads parameter: torch CPU threads of the process (0 = torch's default)")
     p.add_argument("--prefill-dtype", default="auto", choices=PREFILL_DTYPE_NAMES,
                    help="prefill_dtype parameter (auto: bf16 matmuls in prefills on a CPU with native bf16)")
+    p.add_argument("--decode-weights", default="auto", choices=DECODE_WEIGHTS_NAMES,
+                   help="decode_weights parameter (auto: int8 copies for one-token passes where prefills run in bf16)")
     p.add_argument("--fresh-frame-wait", type=float,
                    help="fresh_frame_wait parameter (s; 0: always run on the frame that waited; default: the node's)")
     p.add_argument("--json", type=Path, help="write the report here")
@@ -272,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         model = make_model(a.config, Path(tmp)) if a.config else (a.model or resolve_model_path(""))
         report = run(model, a.duration, a.warmup, a.rate, a.history, a.horizon, tuple(a.size), frames, names,
-                     a.plan_reasoning == "true", a.threads, a.prefill_dtype, a.fresh_frame_wait)
+                     a.plan_reasoning == "true", a.threads, a.prefill_dtype, a.decode_weights,
+                     a.fresh_frame_wait)
     text = json.dumps(report, indent=2)
     print(text)
     if a.json:

@@ -11,6 +11,7 @@
     device: cpu                    # cpu | cuda | cuda:N | mps
     dtype: auto                    # auto | float32 | bfloat16 | float16
     prefill_dtype: auto            # auto (bf16 matmuls in prefills on CPUs with native bf16) | weights | bfloat16
+    decode_weights: auto           # auto (int8 weight copies in decoding passes, < 8 tokens, where prefills run in bf16) | weights | int8
     history_frames: 5              # 1..16 frames of context (the model keeps at most its own number)
     history_period: 0.5            # s between history frames (the model's 2 Hz frame period)
     plan_reasoning: true           # plan via description + action in words (Doe-1); false = from the image

@@ -59,12 +59,13 @@ class EvalConfig:
     device: str = "cpu"
     direct_plan: bool = False       # planning: straight from the image (the nodes' plan_reasoning:=false)
     prefill_dtype: str = "auto"     # the nodes' prefill_dtype parameter: auto | weights (exact) | bfloat16
+    decode_weights: str = "auto"    # the nodes' decode_weights parameter: auto | weights (exact) | int8
 
 
 # ------------------------------------------------------------------------------------------- models
 
 
-def load_model(spec: str, device: str = "cpu", prefill_dtype: str = "auto"):
+def load_model(spec: str, device: str = "cpu", prefill_dtype: str = "auto", decode_weights: str = "auto"):
     """(model or None, info): a checkpoint folder, 'random'/'random-tiny' (untrained), 'none', or '' = built-in."""
     if spec == NONE_MODEL:
         return None, {"name": NONE_MODEL, "untrained": False, "path": None}
@@ -88,9 +89,10 @@ def load_model(spec: str, device: str = "cpu", prefill_dtype: str = "auto"):
     if not (path / "config.json").is_file():
         raise UserError(f"model {spec!r} is not a checkpoint folder (no config.json); expected a folder written by "
                         "save_pretrained, 'random', 'random-tiny' or 'none'")
-    from doe_ros.model.transformer import prefill_dtype_from_name
+    from doe_ros.model.transformer import decode_weights_from_name, prefill_dtype_from_name
 
-    model = DoeWorldModel.from_pretrained(path, device=device, prefill_dtype=prefill_dtype_from_name(prefill_dtype))
+    model = DoeWorldModel.from_pretrained(path, device=device, prefill_dtype=prefill_dtype_from_name(prefill_dtype),
+                                          decode_weights=decode_weights_from_name(decode_weights))
     return model, {"name": path.name, "untrained": False, "path": str(path)}
 
 
@@ -187,7 +189,7 @@ def _init_worker(cfg: EvalConfig, single_thread: bool = False) -> None:
         torch.set_num_threads(1)  # W workers on W cores: no oversubscription
     _Worker.cfg = cfg
     _Worker.source = SampleSource(cfg)
-    _Worker.model, _ = load_model(cfg.model, cfg.device, cfg.prefill_dtype)
+    _Worker.model, _ = load_model(cfg.model, cfg.device, cfg.prefill_dtype, cfg.decode_weights)
 
 
 def _history(source: SampleSource, index: int, history: int) -> list:
@@ -499,7 +501,7 @@ def headline(metrics: dict) -> dict:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """`doe-ros eval planning|vqa|video --data DIR [--model M] [--workers W] ...`."""
-    from doe_ros.model.transformer import PREFILL_DTYPE_NAMES
+    from doe_ros.model.transformer import DECODE_WEIGHTS_NAMES, PREFILL_DTYPE_NAMES
 
     parser.add_argument("task", choices=TASKS, help="what to evaluate")
     parser.add_argument("--data", default="", help="shard folder (doe-ros world --format shards)")
@@ -522,6 +524,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--prefill-dtype", default="auto", choices=PREFILL_DTYPE_NAMES,
                         help="linear layers of multi-token passes (auto: bf16 on a CPU with native bf16; "
                              "weights: exact)")
+    parser.add_argument("--decode-weights", default="auto", choices=DECODE_WEIGHTS_NAMES,
+                        help="weights of one-token decoding passes (auto: int8 where prefills run in bf16; "
+                             "weights: exact)")
     parser.add_argument("--out", default="", help="output folder (default out/eval_TASK)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -536,7 +541,8 @@ def run(args: argparse.Namespace) -> int:
                      nuscenes_root=args.nuscenes_root, nuscenes_qa=args.nuscenes_qa, model=args.model,
                      workers=args.workers, stride=args.stride, limit=args.limit, history=args.history,
                      qa_per_sample=args.qa_per_sample, meteor=not args.no_meteor, device=args.device,
-                     direct_plan=args.direct_plan, prefill_dtype=args.prefill_dtype)
+                     direct_plan=args.direct_plan, prefill_dtype=args.prefill_dtype,
+                     decode_weights=args.decode_weights)
     metrics = evaluate(cfg, progress=not args.no_progress)
     out = Path(args.out or os.path.join("out", f"eval_{args.task}"))
     report = write_report(metrics, out)

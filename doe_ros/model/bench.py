@@ -16,7 +16,7 @@ import torch
 
 from doe_ros.model.checkpoint import load_transformer
 from doe_ros.model.config import DoeConfig
-from doe_ros.model.transformer import DoeTransformer, TransformerConfig, auto_prefill_dtype
+from doe_ros.model.transformer import DoeTransformer, TransformerConfig, auto_decode_weights, auto_prefill_dtype
 
 # the shipped built-in model's decoder (7552-id compact vocabulary, 256 wide, 6 layers), with qk-norm in HF's
 # [heads, head_dim] form so both implementations load the very same save_pretrained folder
@@ -169,11 +169,16 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
     steps: dict[str, list[float]] = {"ours": []}
     if hf is not None:
         steps["hf"] = []
+    int8 = auto_decode_weights(device, dtype)  # what DoeWorldModel.from_pretrained turns on here
+    if int8 is not None:
+        steps[f"ours_{int8}"] = []
     for round_ in range(bench.repeats + 1):  # round 0 warms up and is dropped
         stamps: dict[str, list[float]] = {name: [] for name in steps}
         greedy(ours, prompt, n, stamps=stamps["ours"])
         if hf is not None:
             _hf_generate(hf, prompt, n, stamps["hf"])
+        if int8 is not None:
+            _with_decode_weights(ours, int8, lambda: greedy(ours, prompt, n, stamps=stamps[f"ours_{int8}"]))
         for name in steps:
             steps[name] += _intervals(stamps[name]) if round_ else []
     ours_ms = _median_ms(steps["ours"])
@@ -187,6 +192,16 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
                       greedy_tokens_agreeing=agree, max_abs_logit_diff=logit_err)
         log(f"HF generate: {hf_ms:.2f} ms/token -> ours is {hf_ms / ours_ms:.2f}x faster per token; "
             f"greedy tokens agreeing: {agree}/{n}, max |logit diff| on the prompt {logit_err:.1e}")
+    if int8 is not None:
+        low_ms = _median_ms(steps[f"ours_{int8}"])
+        err, spread = _step_error(ours, prompt, int8)
+        report.update({f"ours_{int8}_ms_per_token": low_ms, f"{int8}_max_abs_logit_diff": err,
+                       "logit_std": spread})
+        line = f"ours with {int8} decode weights: {low_ms:.2f} ms/token"
+        if hf is not None:
+            report[f"speedup_per_token_{int8}"] = report["hf_ms_per_token"] / low_ms
+            line += f" -> {report[f'speedup_per_token_{int8}']:.2f}x faster than HF (fp32)"
+        log(line + f"; one step's logits differ from the exact ones by at most {err:.1e} (their std {spread:.1e})")
 
     long_prompt = ids[:, : bench.prefill_tokens]
     fns = {"ours": lambda: ours.prefill(long_prompt, ours.new_cache(max_tokens=bench.prefill_tokens))}
@@ -205,6 +220,27 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
     if bench.compile:
         report.update(_compiled(ours, prompt, n, bench, log))
     return report
+
+
+def _with_decode_weights(model: DoeTransformer, form: str, fn: Callable[[], torch.Tensor]) -> torch.Tensor:
+    """fn() with the model's decode weights set to `form` (reset after)."""
+    model.set_decode_weights(form)
+    try:
+        return fn()
+    finally:
+        model.set_decode_weights(None)
+
+
+@torch.inference_mode()
+def _step_error(model: DoeTransformer, prompt: torch.Tensor, form: str) -> tuple[float, float]:
+    """(max |logit difference|, std of the exact logits) of one decoding step after the prompt, `form` vs exact
+    weights (a random model's logits are near ties, so greedy agreement would measure little)."""
+    cache = model.new_cache(max_tokens=prompt.shape[1])
+    model.prefill(prompt[:, :-1], cache)
+    exact = model.step(prompt[:, -1], cache)
+    cache.truncate(cache.length - 1)
+    low = _with_decode_weights(model, form, lambda: model.step(prompt[:, -1], cache))
+    return (low - exact).abs().max().item(), exact.std().item()
 
 
 def _prefill_in(model: DoeTransformer, dtype: torch.dtype, ids: torch.Tensor) -> None:

@@ -23,9 +23,11 @@ INIT_STD = 0.02  # Chameleon's initializer_range
 QK_NORM_SHAPES = ("heads", "single")
 # A pass over at least this many tokens runs the decoder's linears in `prefill_dtype` when one is set: there
 # they are matrix products, which bf16 runs ~2x faster on CPUs with AVX512-BF16/AMX (206 x 256 x 1536:
-# 1.73 -> 0.81 ms on the dev box), while one-token matrix-vector steps are faster in fp32 (60 vs 78 us).
+# 1.73 -> 0.81 ms on the dev box), while one-token matrix-vector steps are faster in fp32 (60 vs 78 us) and
+# faster still with int8 weights (set_decode_weights: 24 decoder matrices 954 -> 323 us, out of cache).
 PREFILL_MIN_TOKENS = 8
 BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")  # /proc/cpuinfo flags of CPUs that multiply bf16 natively
+INT8 = "int8"  # the weight form of shorter passes with decode weights int8 (DoeTransformer.set_decode_weights)
 
 
 @dataclass(frozen=True)
@@ -214,7 +216,7 @@ class ForwardContext(NamedTuple):
     start: int  # cache slot of the first new token
     mask: torch.Tensor | None  # additive (T, start + T) for a chunk after cached tokens, else None
     causal: bool
-    lowp: torch.dtype | None  # run the fused linears in this dtype (DoeTransformer.prefill_dtype), else None
+    lowp: torch.dtype | str | None  # the fused linears' weight form in this pass (Fused.weights), None = as stored
 
 
 class Fused:
@@ -230,7 +232,8 @@ class Fused:
         # (parameter dict, name, address): checked every call, so no Module.__getattr__ in the loop
         self._slots = [(m._parameters, name, p.data_ptr()) for m in modules for name, p in m._parameters.items()
                        if p is not None]
-        self._lowp: tuple | None = None  # ((dtype, member versions), weight, bias, out_weight, out_bias)
+        # per form (a prefill's bf16, a decoding step's INT8: both in one frame): (member versions, copies)
+        self._copies: dict[torch.dtype | str, tuple[tuple[int, ...], tuple]] = {}
 
     def valid(self) -> bool:
         """True while every member still is a view into the shared tensors."""
@@ -240,16 +243,47 @@ class Fused:
                 return False
         return True
 
-    def weights(self, dtype: torch.dtype | None = None) -> tuple[torch.Tensor, ...]:
-        """(weight, bias, out_weight, out_bias), or copies in `dtype`, made again after any in-place change
-        of a member (an optimizer step bumps its version counter)."""
+    def weights(self, form: torch.dtype | str | None = None) -> tuple:
+        """(weight, bias, out_weight, out_bias), or copies in another form: a dtype, or INT8 (the matrices as
+        Int8Weight), made again after any in-place change of a member (an optimizer step bumps its version)."""
         tensors = (self.weight, self.bias, self.out_weight, self.out_bias)
-        if dtype is None or dtype == self.weight.dtype:
+        if form is None or form == self.weight.dtype:
             return tensors
-        key = (dtype, tuple(params[name]._version for params, name, _ in self._slots))
-        if self._lowp is None or self._lowp[0] != key:
-            self._lowp = (key, *(None if t is None else t.to(dtype) for t in tensors))
-        return self._lowp[1:]
+        versions = tuple(params[name]._version for params, name, _ in self._slots)
+        held = self._copies.get(form)
+        if held is None or held[0] != versions:
+            if form == INT8:
+                copies = (quantize_int8(self.weight), self.bias,
+                          None if self.out_weight is None else quantize_int8(self.out_weight), self.out_bias)
+            else:
+                copies = tuple(None if t is None else t.to(form) for t in tensors)
+            self._copies[form] = held = (versions, copies)
+        return held[1]
+
+
+class Int8Weight(NamedTuple):
+    """A linear's weight [out, in] as int8 rows and one bf16 scale per row (symmetric, per output channel)."""
+
+    rows: torch.Tensor  # int8 [out, in], contiguous
+    scales: torch.Tensor  # bf16 [out]
+
+    def narrow(self, start: int, stop: int) -> Int8Weight:
+        """Output rows [start, stop)."""
+        return Int8Weight(self.rows[start:stop], self.scales[start:stop])
+
+
+def quantize_int8(weight: torch.Tensor) -> Int8Weight:
+    """Round each output row to int8 steps of its own scale (max |w| / 127, itself rounded to bf16 first, so
+    the int8 values absorb the scale's rounding): weight-only quantization for matrix-vector passes."""
+    w = weight.detach().float()
+    scales = (w.abs().amax(1) / 127).clamp_min(torch.finfo(torch.bfloat16).tiny).to(torch.bfloat16)
+    rows = (w / scales.float()[:, None]).round_().clamp_(-128, 127).to(torch.int8).contiguous()
+    return Int8Weight(rows, scales)
+
+
+def int8_kernel_available() -> bool:
+    """Whether this torch has the CPU int8-weight x bf16-activation matrix kernel (a private op since 2.3)."""
+    return hasattr(torch.ops.aten, "_weight_int8pack_mm")
 
 
 def auto_prefill_dtype(device: torch.device | str, weight_dtype: torch.dtype) -> torch.dtype | None:
@@ -275,8 +309,32 @@ def prefill_dtype_from_name(name: str) -> torch.dtype | str | None:
     return {"auto": "auto", "weights": None, "bfloat16": torch.bfloat16}[name]
 
 
-def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """F.linear computed in the weight's dtype; the result comes back in x's dtype."""
+DECODE_WEIGHTS_NAMES = ("auto", "weights", INT8)  # a parameter / CLI option's values
+
+
+def decode_weights_from_name(name: str) -> str | None:
+    """'auto' -> 'auto' (from_pretrained decides), 'weights' -> None (exact), 'int8' -> INT8."""
+    if name not in DECODE_WEIGHTS_NAMES:
+        raise ValueError(f"decode weights {name!r}: expected one of {', '.join(DECODE_WEIGHTS_NAMES)}")
+    return None if name == "weights" else name
+
+
+def auto_decode_weights(device: torch.device | str, weight_dtype: torch.dtype) -> str | None:
+    """INT8 where auto_prefill_dtype picks bf16 (fp32 weights on a CPU with native bf16 products: the int8 kernel
+    takes bf16 activations) and this torch has the kernel, else None."""
+    if auto_prefill_dtype(device, weight_dtype) is None or not int8_kernel_available():
+        return None
+    return INT8
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor | Int8Weight, bias: torch.Tensor | None) -> torch.Tensor:
+    """F.linear computed in the weight's dtype (an Int8Weight: bf16 activations times int8 rows, fp32
+    accumulation in the kernel); the result comes back in x's dtype."""
+    if isinstance(weight, Int8Weight):
+        rows = x.reshape(-1, x.shape[-1]).to(torch.bfloat16)
+        y = torch.ops.aten._weight_int8pack_mm(rows, weight.rows, weight.scales)
+        y = y.view(*x.shape[:-1], weight.rows.shape[0]).to(x.dtype)
+        return y if bias is None else y + bias
     if weight.dtype == x.dtype:
         return F.linear(x, weight, bias)
     return F.linear(x.to(weight.dtype), weight, bias).to(x.dtype)
@@ -375,7 +433,7 @@ class MLP(nn.Module):
         self.fused: Fused | None = None  # gate+up, set by DoeTransformer.set_decode_layout
         self.hidden = c.intermediate_size
 
-    def forward(self, x: torch.Tensor, lowp: torch.dtype | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, lowp: torch.dtype | str | None = None) -> torch.Tensor:
         fused = self.fused
         if fused is None or not fused.valid():
             return self.down_proj(F.silu(self.gate_proj(x)) * self.up_proj(x))
@@ -433,6 +491,9 @@ class DoeTransformer(nn.Module):
         self.rotary = Rotary(config.head_dim, config.rope_theta, config.max_position_embeddings)
         # set_prefill_dtype: the dtype of the decoder's linears in passes of >= PREFILL_MIN_TOKENS tokens
         self.prefill_dtype: torch.dtype | None = None
+        # set_decode_weights: INT8 = the linears and the output layer of shorter passes use int8 weights
+        self.decode_weights: str | None = None
+        self.head: Fused | None = None  # lm_head's weight, for its int8 copy (set_decode_layout)
         self.apply(self._init_weights)
 
     @staticmethod
@@ -476,7 +537,7 @@ class DoeTransformer(nn.Module):
         # rows (.., T, 1, D) broadcast over the heads of (B, T, heads, D); one query after the cache sees
         # every key, and with no earlier tokens a chunk is plain causal
         cos, sin_signed = cos.to(x.dtype).unsqueeze(-2), sin_signed.to(x.dtype).unsqueeze(-2)
-        lowp = self.prefill_dtype if T >= PREFILL_MIN_TOKENS else None
+        lowp = self.prefill_dtype if T >= PREFILL_MIN_TOKENS else self.decode_weights
         ctx = ForwardContext(cos, sin_signed, cache, start, mask, start == 0 and T > 1, lowp)
         for i, layer in enumerate(self.model.layers):
             x = layer(x, ctx, i)
@@ -485,10 +546,14 @@ class DoeTransformer(nn.Module):
         if last_only:
             x = x[:, -1:]
         x = self.model.norm(x)
+        if vocab is not None and (vocab.step != 1 or not 0 <= vocab.start < vocab.stop <= self.config.vocab_size):
+            raise ValueError(f"vocab must be a contiguous range inside [0, {self.config.vocab_size}), got {vocab}")
+        head = self.head
+        if lowp == INT8 and head is not None and head.valid():
+            weight = head.weights(INT8)[0]
+            return linear(x, weight if vocab is None else weight.narrow(vocab.start, vocab.stop), None)
         if vocab is None:
             return self.lm_head(x)
-        if vocab.step != 1 or not 0 <= vocab.start < vocab.stop <= self.config.vocab_size:
-            raise ValueError(f"vocab must be a contiguous range inside [0, {self.config.vocab_size}), got {vocab}")
         return F.linear(x, self.lm_head.weight[vocab.start : vocab.stop])
 
     @torch.inference_mode()
@@ -535,6 +600,8 @@ class DoeTransformer(nn.Module):
         if self.lm_head.weight is not self.model.embed_tokens.weight:  # a tied table stays row-major for lookups
             w = self.lm_head.weight.data
             self.lm_head.weight.data = w.t().contiguous().t() if enabled else w.contiguous()
+        self.head = Fused([self.lm_head], weight=self.lm_head.weight, bias=None, out_weight=None, out_bias=None) \
+            if enabled else None
         return self
 
     def set_prefill_dtype(self, dtype: torch.dtype | None) -> DoeTransformer:
@@ -544,6 +611,19 @@ class DoeTransformer(nn.Module):
         if dtype is not None and not dtype.is_floating_point:
             raise ValueError(f"prefill dtype must be a floating dtype or None, got {dtype}")
         self.prefill_dtype = dtype
+        return self
+
+    def set_decode_weights(self, form: str | None) -> DoeTransformer:
+        """INT8: passes of fewer than PREFILL_MIN_TOKENS tokens (decoding steps) multiply bf16 activations by
+        int8 copies of the decoder's linears and the output layer (one scale per output row, fp32 accumulation
+        in the kernel). A step is a chain of matrix-vector products bound by how fast the weights stream from
+        memory, and int8 rows stream 4x fewer bytes. The copies are made on first use and again after any
+        change of the weights. None = the weights as stored (exact). Needs the decode layout."""
+        if form not in (None, INT8):
+            raise ValueError(f"decode weights must be None or {INT8!r}, got {form!r}")
+        if form == INT8 and not int8_kernel_available():
+            raise ValueError("decode weights int8 need torch.ops.aten._weight_int8pack_mm (torch >= 2.3)")
+        self.decode_weights = form
         return self
 
     def no_decay_parameter_names(self) -> list[str]:

@@ -40,7 +40,7 @@ from doe_ros.model.kv_cache import KVCache
 from doe_ros.model.pose import poses_to_steps
 from doe_ros.model.sequence import SequenceBuilder
 from doe_ros.model.text import TextTokenizer
-from doe_ros.model.transformer import DoeTransformer, apply_rope, auto_prefill_dtype
+from doe_ros.model.transformer import DoeTransformer, apply_rope, auto_decode_weights, auto_prefill_dtype
 from doe_ros.model.vocab import chameleon_layout
 from doe_ros.model.vq import VQGAN
 
@@ -236,12 +236,15 @@ class DoeWorldModel:
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu", dtype: torch.dtype | None = None,
-                        prefill_dtype: torch.dtype | str | None = "auto") -> DoeWorldModel:
+                        prefill_dtype: torch.dtype | str | None = "auto",
+                        decode_weights: str | None = "auto") -> DoeWorldModel:
         """Our folder (config.json `doe` section) or an HF Chameleon / Lumina-mGPT / Doe-1 folder.
 
         `prefill_dtype`: the dtype of the decoder's linear layers in multi-token passes (see
         DoeTransformer.set_prefill_dtype); "auto" = bfloat16 for fp32 weights on a CPU with native bf16, None
-        = the weights' dtype everywhere (exact).
+        = the weights' dtype everywhere (exact). `decode_weights`: "int8" = int8 weight copies in the shorter
+        passes (DoeTransformer.set_decode_weights); "auto" = int8 where the prefills run in bfloat16, None =
+        exact. Both None: the stored weights' numerics in every pass.
         """
         folder = Path(path)
         cfg = load_config(folder)
@@ -249,6 +252,9 @@ class DoeWorldModel:
         if prefill_dtype == "auto":
             prefill_dtype = auto_prefill_dtype(device, transformer.lm_head.weight.dtype)
         transformer.set_prefill_dtype(prefill_dtype)
+        if decode_weights == "auto":
+            decode_weights = auto_decode_weights(device, transformer.lm_head.weight.dtype)
+        transformer.set_decode_weights(decode_weights)
         if DOE_SECTION in cfg:
             config = DoeConfig.from_dict(cfg[DOE_SECTION]).with_changes(transformer=tcfg)
             # the bin rows are frozen, so re-writing them is exact for fp32 files and undoes fp16 storage

@@ -56,6 +56,14 @@ def _prefill_dtype(value: Value) -> str | None:
     return f"invalid prefill_dtype {value!r}; expected one of {', '.join(PREFILL_DTYPE_NAMES)}"
 
 
+def _decode_weights(value: Value) -> str | None:
+    from doe_ros.model.transformer import DECODE_WEIGHTS_NAMES
+
+    if value in DECODE_WEIGHTS_NAMES:
+        return None
+    return f"invalid decode_weights {value!r}; expected one of {', '.join(DECODE_WEIGHTS_NAMES)}"
+
+
 def _frame_id(empty_ok: bool) -> Check:
     def check(value: Value) -> str | None:
         if value == "" and empty_ok:
@@ -135,6 +143,9 @@ SESSION = [
     ParamSpec("dtype", "auto", "model weights dtype (auto = float32 on cpu, bfloat16 on accelerators)", read_only=True, check=_dtype),
     ParamSpec("prefill_dtype", "auto", "linear layers of multi-token passes (auto = bfloat16 for float32 weights "
               "on a CPU with native bf16; weights = the weights' dtype, exact)", read_only=True, check=_prefill_dtype),
+    ParamSpec("decode_weights", "auto", "weights of decoding passes, under 8 tokens (int8 = int8 copies, 4x fewer "
+              "bytes a step; auto = int8 where prefills run in bfloat16; weights = as stored, exact)", read_only=True,
+              check=_decode_weights),
     ParamSpec("history_frames", 5, "camera frames of context given to the model (incl. the current one)", (1, MAX_HISTORY_FRAMES), read_only=True),
     ParamSpec(
         "history_period", 0.5,

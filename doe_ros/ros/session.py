@@ -59,6 +59,7 @@ class SessionConfig:
     device: str = "cpu"
     dtype: str = "auto"
     prefill_dtype: str = "auto"
+    decode_weights: str = "auto"
     history_frames: int = 5
     history_period: float = 0.5
     plan_reasoning: bool = True         # plan via description + action in words (Doe-1), else from the image
@@ -96,17 +97,18 @@ def resolve_model_path(model_path: str, builtin: list[Path] | None = None) -> Pa
                     "pass -p model_path:=<checkpoint folder>")
 
 
-def load_model(path: Path, device: str, dtype: str, prefill_dtype: str = "auto") -> Any:
+def load_model(path: Path, device: str, dtype: str, prefill_dtype: str = "auto", decode_weights: str = "auto") -> Any:
     """DoeWorldModel.from_pretrained with one UserError naming the folder for any failure."""
     import torch
 
-    from doe_ros.model.transformer import prefill_dtype_from_name
+    from doe_ros.model.transformer import decode_weights_from_name, prefill_dtype_from_name
     from doe_ros.model.world_model import DoeWorldModel
 
     torch_dtype = None if DTYPES[dtype] is None else getattr(torch, DTYPES[dtype])
-    prefill = prefill_dtype_from_name(prefill_dtype)
+    prefill, decode = prefill_dtype_from_name(prefill_dtype), decode_weights_from_name(decode_weights)
     try:
-        return DoeWorldModel.from_pretrained(str(path), device=device, dtype=torch_dtype, prefill_dtype=prefill)
+        return DoeWorldModel.from_pretrained(str(path), device=device, dtype=torch_dtype, prefill_dtype=prefill,
+                                             decode_weights=decode)
     except UserError as err:
         message = str(err)
         raise UserError(message if str(path) in message else f"cannot load model checkpoint {str(path)!r}: {message}") from None
@@ -209,7 +211,8 @@ class DriveSession:
         self.config = config
         self.use_threads()
         self.model_path = resolve_model_path(config.model_path)
-        self.model = load_model(self.model_path, config.device, config.dtype, config.prefill_dtype)
+        self.model = load_model(self.model_path, config.device, config.dtype, config.prefill_dtype,
+                                config.decode_weights)
         self.model_name = self.model_path.name
         self.device = config.device
         # The model keeps at most its own history_frames of context; more would be encoded for nothing.

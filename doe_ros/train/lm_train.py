@@ -223,7 +223,8 @@ def build_model(cfg: LMTrainConfig, ds, vq_dir: str | Path | None, resume: Path 
                 env: DistEnv) -> DoeWorldModel:
     """A fresh model (VQ from `vq_dir`, BPE from the shards) or the checkpoint's, architecture-checked."""
     if resume is not None:
-        model = DoeWorldModel.from_pretrained(resume, device="cpu", prefill_dtype=None)  # trains exact
+        model = DoeWorldModel.from_pretrained(resume, device="cpu", prefill_dtype=None,  # trains exact
+                                              decode_weights=None)
         vq = VQGAN.from_pretrained(vq_dir) if vq_dir is not None else model.vq
         expected = cfg.doe_config(vq)
         check_architecture(expected, model.config, resume)

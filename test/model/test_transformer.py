@@ -305,6 +305,51 @@ def test_prefill_dtype_runs_multi_token_passes_in_bf16_and_follows_updates():
         model.set_prefill_dtype(torch.int8)
 
 
+@pytest.mark.skipif(not hasattr(torch.ops.aten, "_weight_int8pack_mm"), reason="torch without the int8 kernel")
+def test_int8_decode_weights_run_short_passes_close_to_fp32_and_follow_updates():
+    from doe_ros.model.transformer import INT8, PREFILL_MIN_TOKENS, quantize_int8
+
+    w = torch.randn(48, 32)
+    q = quantize_int8(w)
+    assert q.rows.dtype == torch.int8 and q.scales.dtype == torch.bfloat16
+    # each weight within half a step of its row's scale (the int8 values absorb the scale's bf16 rounding)
+    step = q.scales.float()[:, None]
+    assert ((q.rows.float() * step - w).abs() <= 0.5 * step + 1e-7).all()
+
+    model = make_model().set_decode_layout()
+    prompt, steps = ids(1, 2 * PREFILL_MIN_TOKENS), ids(1, 4, seed=2)
+
+    def decode(vocab=None) -> tuple[torch.Tensor, torch.Tensor]:
+        cache = model.new_cache(max_tokens=32)
+        prefilled = model(prompt, cache, last_only=True)
+        return prefilled, torch.cat([model(steps[:, i : i + 1], cache, vocab=vocab) for i in range(4)], 1)
+
+    with torch.no_grad():
+        ref_prefill, ref = decode()
+        model.set_decode_weights(INT8)
+        prefill, low = decode()
+        assert torch.equal(prefill, ref_prefill)  # a prefill never takes the int8 path
+        assert low.dtype == torch.float32 and not torch.equal(low, ref)
+        torch.testing.assert_close(low, ref, atol=0.05, rtol=0.05)
+        _, part = decode(vocab=range(10, 40))  # the output layer's int8 rows, narrowed
+        # a frame's bf16 prefill between decoding steps keeps the int8 copies (one per form, not one slot)
+        fused = model.model.layers[0].mlp.fused
+        held = fused.weights(INT8)[0]
+        fused.weights(torch.bfloat16)
+        assert fused.weights(INT8)[0] is held
+        torch.testing.assert_close(part, low[..., 10:40], atol=1e-5, rtol=1e-5)
+        # an in-place update (an optimizer step) reaches the int8 copies; the output layer's too
+        model.model.layers[0].self_attn.o_proj.weight.mul_(-1.0)
+        model.lm_head.weight.mul_(2.0)
+        _, changed = decode()
+        model.set_decode_weights(None)
+        _, exact = decode()
+        torch.testing.assert_close(changed, exact, atol=0.1, rtol=0.05)
+        assert (changed - low).abs().max() > 0.1
+    with pytest.raises(ValueError, match="int8"):
+        model.set_decode_weights("int4")
+
+
 def test_vocab_range_gives_those_logits_only():
     model = make_model().set_decode_layout()
     x = ids(2, 6)

@@ -103,6 +103,8 @@ def test_bad_overrides_fail_node_creation_and_release_the_session(ros, model_dir
         PerceptionNode(context=ros.context, parameter_overrides=_overrides(model_dir, history_frames="five"))
     with pytest.raises(InvalidParameterValueException, match="invalid device"):
         PerceptionNode(context=ros.context, parameter_overrides=_overrides(model_dir, device="tpu"))
+    with pytest.raises(InvalidParameterValueException, match="invalid decode_weights 'int4'"):
+        PerceptionNode(context=ros.context, parameter_overrides=_overrides(model_dir, decode_weights="int4"))
     with pytest.raises(InvalidParameterValueException, match="invalid topic name"):
         PerceptionNode(context=ros.context, parameter_overrides=_overrides(model_dir, description_topic="bad topic!"))
     assert loaded._users == 1  # only the fixture holds it: failed nodes gave theirs back
