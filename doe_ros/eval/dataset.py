@@ -89,10 +89,8 @@ def load_model(spec: str, device: str = "cpu", prefill_dtype: str = "auto", deco
     if not (path / "config.json").is_file():
         raise UserError(f"model {spec!r} is not a checkpoint folder (no config.json); expected a folder written by "
                         "save_pretrained, 'random', 'random-tiny' or 'none'")
-    from doe_ros.model.transformer import decode_weights_from_name, prefill_dtype_from_name
-
-    model = DoeWorldModel.from_pretrained(path, device=device, prefill_dtype=prefill_dtype_from_name(prefill_dtype),
-                                          decode_weights=decode_weights_from_name(decode_weights))
+    model = DoeWorldModel.from_pretrained(path, device=device, prefill_dtype=prefill_dtype,
+                                          decode_weights=decode_weights)
     return model, {"name": path.name, "untrained": False, "path": str(path)}
 
 

@@ -178,7 +178,8 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
         if hf is not None:
             _hf_generate(hf, prompt, n, stamps["hf"])
         if int8 is not None:
-            _with_decode_weights(ours, int8, lambda: greedy(ours, prompt, n, stamps=stamps[f"ours_{int8}"]))
+            _with_setting(ours.set_decode_weights, int8,
+                          lambda: greedy(ours, prompt, n, stamps=stamps[f"ours_{int8}"]))
         for name in steps:
             steps[name] += _intervals(stamps[name]) if round_ else []
     ours_ms = _median_ms(steps["ours"])
@@ -204,12 +205,17 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
         log(line + f"; one step's logits differ from the exact ones by at most {err:.1e} (their std {spread:.1e})")
 
     long_prompt = ids[:, : bench.prefill_tokens]
-    fns = {"ours": lambda: ours.prefill(long_prompt, ours.new_cache(max_tokens=bench.prefill_tokens))}
+
+    def prefill_ours() -> torch.Tensor:
+        return ours.prefill(long_prompt, ours.new_cache(max_tokens=bench.prefill_tokens))
+
+    fns = {"ours": prefill_ours}
     if hf is not None:
         fns["hf"] = lambda: _hf_prefill(hf, long_prompt)
     lowp = auto_prefill_dtype(device, dtype)
     if lowp is not None:  # what DoeWorldModel.from_pretrained turns on here: bf16 matmuls in prefills
-        fns[f"ours_{str(lowp).removeprefix('torch.')}"] = lambda: _prefill_in(ours, lowp, long_prompt)
+        fns[f"ours_{str(lowp).removeprefix('torch.')}"] = lambda: _with_setting(ours.set_prefill_dtype, lowp,
+                                                                                 prefill_ours)
     t = _best_times(fns, bench.repeats, device)
     for name, seconds in t.items():
         report[f"{name}_prefill_tokens_per_s"] = bench.prefill_tokens / seconds
@@ -222,13 +228,13 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
     return report
 
 
-def _with_decode_weights(model: DoeTransformer, form: str, fn: Callable[[], torch.Tensor]) -> torch.Tensor:
-    """fn() with the model's decode weights set to `form` (reset after)."""
-    model.set_decode_weights(form)
+def _with_setting(setter: Callable[[object], object], value: object, fn: Callable[[], torch.Tensor]) -> torch.Tensor:
+    """fn() with a model setting (set_prefill_dtype, set_decode_weights) at `value`, reset to None (exact) after."""
+    setter(value)
     try:
         return fn()
     finally:
-        model.set_decode_weights(None)
+        setter(None)
 
 
 @torch.inference_mode()
@@ -239,17 +245,8 @@ def _step_error(model: DoeTransformer, prompt: torch.Tensor, form: str) -> tuple
     model.prefill(prompt[:, :-1], cache)
     exact = model.step(prompt[:, -1], cache)
     cache.truncate(cache.length - 1)
-    low = _with_decode_weights(model, form, lambda: model.step(prompt[:, -1], cache))
+    low = _with_setting(model.set_decode_weights, form, lambda: model.step(prompt[:, -1], cache))
     return (low - exact).abs().max().item(), exact.std().item()
-
-
-def _prefill_in(model: DoeTransformer, dtype: torch.dtype, ids: torch.Tensor) -> None:
-    """One prefill with the model's prefill dtype set to `dtype` (reset after)."""
-    model.set_prefill_dtype(dtype)
-    try:
-        model.prefill(ids, model.new_cache(max_tokens=ids.shape[1]))
-    finally:
-        model.set_prefill_dtype(None)
 
 
 @torch.inference_mode()

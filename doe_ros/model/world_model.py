@@ -40,7 +40,8 @@ from doe_ros.model.kv_cache import KVCache
 from doe_ros.model.pose import poses_to_steps
 from doe_ros.model.sequence import SequenceBuilder
 from doe_ros.model.text import TextTokenizer
-from doe_ros.model.transformer import DoeTransformer, apply_rope, auto_decode_weights, auto_prefill_dtype
+from doe_ros.model.transformer import (DoeTransformer, apply_rope, auto_decode_weights, auto_prefill_dtype,
+                                       decode_weights_from_name, prefill_dtype_from_name)
 from doe_ros.model.vocab import chameleon_layout
 from doe_ros.model.vq import VQGAN
 
@@ -244,8 +245,13 @@ class DoeWorldModel:
         DoeTransformer.set_prefill_dtype); "auto" = bfloat16 for fp32 weights on a CPU with native bf16, None
         = the weights' dtype everywhere (exact). `decode_weights`: "int8" = int8 weight copies in the shorter
         passes (DoeTransformer.set_decode_weights); "auto" = int8 where the prefills run in bfloat16, None =
-        exact. Both None: the stored weights' numerics in every pass.
+        exact. Both None: the stored weights' numerics in every pass. Either also takes its parameter's names
+        (PREFILL_DTYPE_NAMES, DECODE_WEIGHTS_NAMES: "weights" = None).
         """
+        if isinstance(prefill_dtype, str):
+            prefill_dtype = prefill_dtype_from_name(prefill_dtype)
+        if decode_weights is not None:
+            decode_weights = decode_weights_from_name(decode_weights)
         folder = Path(path)
         cfg = load_config(folder)
         transformer, tcfg = load_transformer(folder, device, dtype)

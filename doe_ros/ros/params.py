@@ -48,20 +48,14 @@ def _dtype(value: Value) -> str | None:
     return None if value in DTYPES else f"invalid dtype {value!r}; expected one of {', '.join(DTYPES)}"
 
 
-def _prefill_dtype(value: Value) -> str | None:
-    from doe_ros.model.transformer import PREFILL_DTYPE_NAMES  # torch: imported when a node checks it
+def _transformer_names(param: str, names: str) -> Check:
+    """A check that the value is one of doe_ros.model.transformer's tuple `names` (the parameter's values)."""
+    def check(value: Value) -> str | None:
+        from doe_ros.model import transformer  # torch: imported when a node checks it
 
-    if value in PREFILL_DTYPE_NAMES:
-        return None
-    return f"invalid prefill_dtype {value!r}; expected one of {', '.join(PREFILL_DTYPE_NAMES)}"
-
-
-def _decode_weights(value: Value) -> str | None:
-    from doe_ros.model.transformer import DECODE_WEIGHTS_NAMES
-
-    if value in DECODE_WEIGHTS_NAMES:
-        return None
-    return f"invalid decode_weights {value!r}; expected one of {', '.join(DECODE_WEIGHTS_NAMES)}"
+        allowed = getattr(transformer, names)
+        return None if value in allowed else f"invalid {param} {value!r}; expected one of {', '.join(allowed)}"
+    return check
 
 
 def _frame_id(empty_ok: bool) -> Check:
@@ -142,10 +136,11 @@ SESSION = [
     ParamSpec("device", "cpu", "torch device of the model", read_only=True, check=_device),
     ParamSpec("dtype", "auto", "model weights dtype (auto = float32 on cpu, bfloat16 on accelerators)", read_only=True, check=_dtype),
     ParamSpec("prefill_dtype", "auto", "linear layers of multi-token passes (auto = bfloat16 for float32 weights "
-              "on a CPU with native bf16; weights = the weights' dtype, exact)", read_only=True, check=_prefill_dtype),
+              "on a CPU with native bf16; weights = the weights' dtype, exact)", read_only=True,
+              check=_transformer_names("prefill_dtype", "PREFILL_DTYPE_NAMES")),
     ParamSpec("decode_weights", "auto", "weights of decoding passes, under 8 tokens (int8 = int8 copies, 4x fewer "
               "bytes a step; auto = int8 where prefills run in bfloat16; weights = as stored, exact)", read_only=True,
-              check=_decode_weights),
+              check=_transformer_names("decode_weights", "DECODE_WEIGHTS_NAMES")),
     ParamSpec("history_frames", 5, "camera frames of context given to the model (incl. the current one)", (1, MAX_HISTORY_FRAMES), read_only=True),
     ParamSpec(
         "history_period", 0.5,

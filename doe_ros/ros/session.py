@@ -101,14 +101,12 @@ def load_model(path: Path, device: str, dtype: str, prefill_dtype: str = "auto",
     """DoeWorldModel.from_pretrained with one UserError naming the folder for any failure."""
     import torch
 
-    from doe_ros.model.transformer import decode_weights_from_name, prefill_dtype_from_name
     from doe_ros.model.world_model import DoeWorldModel
 
     torch_dtype = None if DTYPES[dtype] is None else getattr(torch, DTYPES[dtype])
-    prefill, decode = prefill_dtype_from_name(prefill_dtype), decode_weights_from_name(decode_weights)
     try:
-        return DoeWorldModel.from_pretrained(str(path), device=device, dtype=torch_dtype, prefill_dtype=prefill,
-                                             decode_weights=decode)
+        return DoeWorldModel.from_pretrained(str(path), device=device, dtype=torch_dtype,
+                                             prefill_dtype=prefill_dtype, decode_weights=decode_weights)
     except UserError as err:
         message = str(err)
         raise UserError(message if str(path) in message else f"cannot load model checkpoint {str(path)!r}: {message}") from None
