@@ -4,7 +4,9 @@ Runs `--nodes` (default perception, planner and predictor, like `bringup`, one s
 process against a 30 Hz camera with 10 Hz odometry (published from a second process, as a camera driver
 would) for `--duration` seconds after a warm-up, and reports
 per node the latency (image receipt -> publish) p50/p95, frames received/processed/dropped, the session's
-shared-work counters, and the process RSS after warm-up and at the end. The camera repeats the frames
+shared-work counters, and the process RSS after warm-up and at the end. Before the camera starts, the
+first node's model task is timed alone on the same frames (`model_alone`: no camera, executor or DDS),
+so a run's latencies can be set beside what the model costs on the CPU that day. The camera repeats the frames
 of a bundled bag (`--bag`; random pixels with `--bag ''`). `--model ''` (default) is the shipped
 built-in model; `--config tiny|builtin` uses a random-init model of that preset instead.
 """
@@ -23,6 +25,7 @@ import numpy as np
 
 NS = 1_000_000_000
 RSS_EVERY_S = 10.0
+ALONE_S = 5.0  # seconds of model calls timed alone, after the history filled
 
 
 def rss_bytes() -> int:
@@ -126,6 +129,43 @@ CALL_KEYS = ("vq_ms", "context_ms", "task_ms", "total_ms", "tokens_encoded", "to
              "tokens_generated", "frames_encoded", "frames_restored")
 
 
+def model_alone(model, frames: list[np.ndarray], task: str, plan_reasoning: bool, history: int, horizon: int,
+                seconds: float = ALONE_S) -> dict:
+    """`task` (plan, describe or imagine) timed on the model alone, one new 2 Hz history frame per call at
+    5 m/s straight, for `seconds` after the history filled; the model's stream is reset after."""
+    from doe_ros.model.frame import Frame
+
+    step = np.array([2.5, 0.0, 0.0])
+    actions = np.cumsum(np.tile(step, (horizon, 1)), axis=0)  # imagine: straight on at the same speed
+    window: list = []
+    rows: list[tuple[float, float, float, float]] = []
+    deadline = None
+    i = 0
+    while deadline is None or time.monotonic() < deadline or len(rows) < 3:
+        frame = Frame(frames[i % len(frames)], (i + 1) * NS // 2, step.copy() if i else None)
+        window = [*window, frame][-history:]
+        t0 = time.perf_counter()
+        if task == "plan":
+            model.plan(window, reason=plan_reasoning)
+        elif task == "describe":
+            model.describe(window)
+        else:
+            model.imagine(window, actions)
+        ms = (time.perf_counter() - t0) * 1e3
+        s = model.last_stats
+        if i >= history:  # the history is full: one new frame per call, as in the nodes' steady state
+            rows.append((ms, s.vq_ms, s.context_ms - s.vq_ms, s.task_ms))
+        elif i == history - 1:
+            deadline = time.monotonic() + seconds
+        i += 1
+    model.reset()
+    a = np.array(rows)
+    p50 = np.median(a, axis=0)
+    return {"task": task, "calls": len(rows), "p50_ms": round(float(p50[0]), 1),
+            "p95_ms": round(float(np.percentile(a[:, 0], 95)), 1), "vq_ms_p50": round(float(p50[1]), 1),
+            "prefill_ms_p50": round(float(p50[2]), 1), "task_ms_p50": round(float(p50[3]), 1)}
+
+
 def model_call_means(before: dict, after: dict) -> dict:
     """Per model call over the measured window (all tasks): where the time goes (VQ encoding, context
     prefill, the task at the tip) and how many tokens each call encoded, reused and generated."""
@@ -170,6 +210,12 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             Parameter("decode_weights", value=decode_weights),
             *([] if fresh_frame_wait is None else [Parameter("fresh_frame_wait", value=float(fresh_frame_wait))])])
         load_s = time.monotonic() - t_load
+        session = nodes[0].session
+        session.use_threads()
+        task = "plan" if "planner" in node_names else "describe" if "perception" in node_names else "imagine"
+        rng = np.random.default_rng(0)
+        alone = model_alone(session.model, frames or [rng.integers(0, 256, (*hw, 3), dtype=np.uint8)], task,
+                            plan_reasoning, session.history_frames, horizon)
         for node in nodes:
             executor.add_node(node)
         spin_thread.start()
@@ -206,7 +252,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             "rss_mib_after_warmup": round(rss0 / 2**20, 1), "rss_mib_end": round(rss1 / 2**20, 1),
             "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2), "rss_mib_trace": rss_trace,
             "num_threads": int(threads), "prefill_dtype": prefill_dtype, "decode_weights": decode_weights, "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value, "nodes": {}, "session": nodes[0].session.snapshot(),
-            "model_calls": model_call_means(totals0, dict(model.totals)),
+            "model_calls": model_call_means(totals0, dict(model.totals)), "model_alone": alone,
         }
         for node in nodes:
             c, b = node.counters.snapshot(), before[node.get_name()]

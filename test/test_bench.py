@@ -1,0 +1,46 @@
+"""The benchmarks' own logic (they report and never assert timings; these tests check what they count)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from doe_ros.model.config import DoeConfig
+from doe_ros.model.world_model import DoeWorldModel
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield DoeWorldModel.random_init(DoeConfig.tiny(), seed=0)
+    torch.set_num_threads(n)
+
+
+@pytest.mark.parametrize("task", ["plan", "describe", "imagine"])
+def test_model_alone_times_steady_state_calls_and_resets_the_stream(tiny, task):
+    bench_nodes = _load("bench_nodes")
+    cfg = tiny.config
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (cfg.image_height, cfg.image_width, 3), dtype=np.uint8) for _ in range(3)]
+    history = 2
+    report = bench_nodes.model_alone(tiny, frames, task, False, history, horizon=1, seconds=0.0)
+    assert report["task"] == task and report["calls"] == 3  # the minimum, after the history filled
+    assert 0 < report["p50_ms"] <= report["p95_ms"]
+    assert report["vq_ms_p50"] > 0 and report["task_ms_p50"] > 0
+    last = tiny.last_stats  # the last timed call: one new frame after a full history kept in the cache
+    assert last.frames_encoded == 1 and last.tokens_reused > 0 and last.tokens_trimmed > 0
+    assert tiny.stream.frames == [] and tiny.stream.cache.length == 0  # the nodes start on a clean stream
