@@ -182,10 +182,10 @@ def run_nodes(cfg: ReplayConfig, model: Path, camera: str, camera_type: str, out
                 "-p", f"image_topic:={image_topic}", "-p", f"device:={cfg.device}"]
     with RosProcess("doe_replay", num_threads=executor_threads(3) + 1) as proc:
         nodes = create_nodes(context=proc.context, cli_args=ros_args)
+        for node in nodes:
+            proc.adopt(node)  # destroyed when proc closes, after its executor stopped
         recorder = None
         try:
-            for node in nodes:
-                proc.executor.add_node(node)
             recorder = BagRecorder(proc.node, outputs, list(RECORDED)).start()
             if not recorder.wait_ready(RECORDER_READY_S):
                 raise UserError(f"the nodes' topics {recorder.missing} did not appear within {RECORDER_READY_S} s")
@@ -211,9 +211,6 @@ def run_nodes(cfg: ReplayConfig, model: Path, camera: str, camera_type: str, out
         finally:
             if recorder is not None:
                 recorder.abort()
-            for node in nodes:
-                proc.executor.remove_node(node)
-                node.destroy_node()
     return {"nodes": counters, "recorded": counts}
 
 

@@ -78,6 +78,7 @@ class RosProcess:
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, name=f"{node_name}-spin", daemon=True)
         self._old_handlers: dict[int, Any] = {}
+        self._adopted: list[Any] = []
         self._closed = False
 
     def _spin(self) -> None:
@@ -101,6 +102,13 @@ class RosProcess:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def adopt(self, node: Any) -> None:
+        """Spin `node` (created in `self.context`) too; `close` destroys it after the executor has stopped.
+        Removing a node from the spinning executor and destroying it raced with the spin thread, which could
+        still be adding the node's handles to its wait set (InvalidHandle, and the spin thread died)."""
+        self._adopted.append(node)
+        self.executor.add_node(node)
+
     def wait(self, done: threading.Event | None = None, timeout: float | None = None) -> bool:
         """Block until `done` is set, a signal arrives, or `timeout` passes; True if `done` was set."""
         import time
@@ -116,13 +124,15 @@ class RosProcess:
         return done is not None and done.is_set()
 
     def close(self) -> None:
-        """Executor, spin thread, node, context: in that order (else rclpy may abort at exit)."""
+        """Executor, spin thread, nodes, context: in that order (else rclpy may abort at exit)."""
         if self._closed:
             return
         self._closed = True
         self.executor.shutdown()
         if self._thread.is_alive():
             self._thread.join(5)
+        for node in reversed(self._adopted):
+            node.destroy_node()
         self.node.destroy_node()
         self._rclpy.try_shutdown(context=self.context)
         for sig, handler in self._old_handlers.items():
