@@ -251,7 +251,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             "predictor_horizon": horizon, "published_frames": published,
             "rss_mib_after_warmup": round(rss0 / 2**20, 1), "rss_mib_end": round(rss1 / 2**20, 1),
             "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2), "rss_mib_trace": rss_trace,
-            "num_threads": int(threads), "prefill_dtype": prefill_dtype, "decode_weights": decode_weights, "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value, "nodes": {}, "session": nodes[0].session.snapshot(),
+            "num_threads": int(threads), "model_threads": nodes[0].session.threads, "prefill_dtype": prefill_dtype, "decode_weights": decode_weights, "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value, "nodes": {}, "session": nodes[0].session.snapshot(),
             "model_calls": model_call_means(totals0, dict(model.totals)), "model_alone": alone,
         }
         for node in nodes:
@@ -297,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=int, nargs=2, default=[360, 640], metavar=("H", "W"),
                    help="camera image size of random pixels (a bag keeps its own)")
     p.add_argument("--threads", type=int, default=1,
-                   help="num_threads parameter: torch CPU threads of the process (0 = torch's default)")
+                   help="num_threads parameter: torch CPU threads of the process (0 = the nodes' auto: one per core less one)")
     p.add_argument("--prefill-dtype", default="auto", choices=PREFILL_DTYPE_NAMES,
                    help="prefill_dtype parameter (auto: bf16 matmuls in prefills on a CPU with native bf16)")
     p.add_argument("--decode-weights", default="auto", choices=DECODE_WEIGHTS_NAMES,

@@ -203,9 +203,10 @@ class BagRecorder:
             self._thread.join(5)
         if drain:
             self._drain()
-        for sub in self._subscriptions:
-            self.node.destroy_subscription(sub)
-        self._subscriptions.clear()
+        # The subscriptions stay, inert (on_raw writes nothing once the writer is gone), until the node is
+        # destroyed after its executor stopped: destroying one while another thread spins the node can kill the
+        # spin thread with InvalidHandle (ros2/rclpy#1284: the executor adds the destroyed subscription's event
+        # handlers to its wait set; seen in make test).
         with self._lock:
             writer, self._writer = self._writer, None
         return writer
@@ -228,8 +229,7 @@ class BagRecorder:
                 sub.callback(*taken)  # on_raw(data, info)
 
     def stop(self) -> dict[str, int]:
-        """Take what is still pending, unsubscribe and finish the bag (metadata written); returns messages
-        per topic."""
+        """Take what is still pending and finish the bag (metadata written); returns messages per topic."""
         writer = self._shutdown_io(drain=True)
         if writer is not None:
             try:
@@ -240,7 +240,7 @@ class BagRecorder:
         return dict(self.counts)
 
     def abort(self) -> None:
-        """Unsubscribe and delete the unfinished bag."""
+        """Stop writing and delete the unfinished bag."""
         writer = self._shutdown_io()
         if writer is not None:
             self._remove(writer)

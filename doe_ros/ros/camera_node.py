@@ -341,6 +341,7 @@ class CameraNode(Node, metaclass=ABCMeta):
             "last error": c["last_error"],
             "model": self.session.model_name,
             "device": self.session.device,
+            "model threads": self.session.threads,
         }
         values.update({f"session {k}": v for k, v in self.session.snapshot().items()})
         return level, message, values

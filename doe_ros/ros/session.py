@@ -12,7 +12,9 @@ No rclpy here: nodes convert messages and call this class.
 
 from __future__ import annotations
 
+import functools
 import math
+import os
 import threading
 import time
 from collections import OrderedDict, deque
@@ -63,12 +65,33 @@ class SessionConfig:
     history_frames: int = 5
     history_period: float = 0.5
     plan_reasoning: bool = True         # plan via description + action in words (Doe-1), else from the image
-    num_threads: int = 0                # torch intra-op threads for the process (0: torch's default)
+    num_threads: int = 0                # torch intra-op threads for the process (0: auto_threads())
 
     @classmethod
     def from_params(cls, params: dict[str, Any]) -> SessionConfig:
         """From a node's parameter dict (extra keys are ignored)."""
         return cls(**{f.name: params[f.name] for f in fields(cls) if f.name in params})
+
+
+def auto_threads(default: int, env: dict[str, str] | None = None) -> int:
+    """The model's intra-op threads for `num_threads` 0: torch's `default` (one per core) less one, at least 1,
+    so the camera driver, DDS and the executor thread keep a core; `default` itself when OMP_NUM_THREADS is set
+    (the user chose). A parallel region waits for its slowest thread, and one preempted by a camera callback
+    stalls the rest: on 2 cores with a 30 Hz camera, the direct planner's p95 was 244 / 302 ms with 1 thread
+    vs 340 / 318 ms with 2 (A/B pairs; alone, 2 threads are 1.4-1.7x faster), perception's 1194 vs 1298 ms."""
+    env = os.environ if env is None else env
+    if env.get("OMP_NUM_THREADS"):
+        return default
+    return max(1, default - 1)
+
+
+@functools.cache
+def _torch_default_threads() -> int:
+    """torch's intra-op thread count when the first session of the process asks (before any session set it; later
+    sessions in the process, e.g. tests, must not take one less each time)."""
+    import torch
+
+    return torch.get_num_threads()
 
 
 def builtin_model_candidates() -> list[Path]:
@@ -207,6 +230,7 @@ class DriveSession:
 
     def __init__(self, config: SessionConfig):
         self.config = config
+        self.threads = config.num_threads or auto_threads(_torch_default_threads())
         self.use_threads()
         self.model_path = resolve_model_path(config.model_path)
         self.model = load_model(self.model_path, config.device, config.dtype, config.prefill_dtype,
@@ -408,13 +432,13 @@ class DriveSession:
             self.model.config = config.with_changes(sampling=replace(config.sampling, **changes))
 
     def use_threads(self) -> None:
-        """Give the calling thread the session's torch thread count (`num_threads`); call it once in every
-        thread that runs the model. OpenMP keeps the count per thread: one set in the constructor's thread
-        does not reach the node workers, which start with OMP_NUM_THREADS (or all cores) instead."""
-        if self.config.num_threads > 0:
-            import torch
+        """Give the calling thread the session's torch thread count (`threads`: `num_threads`, or auto_threads
+        for 0); call it once in every thread that runs the model. OpenMP keeps the count per thread: one set in
+        the constructor's thread does not reach the node workers, which start with OMP_NUM_THREADS (or all
+        cores) instead."""
+        import torch
 
-            torch.set_num_threads(self.config.num_threads)
+        torch.set_num_threads(self.threads)
 
     def snapshot(self) -> dict[str, int]:
         """A copy of the sharing counters."""
