@@ -166,6 +166,11 @@ def model_alone(model, frames: list[np.ndarray], task: str, plan_reasoning: bool
             "prefill_ms_p50": round(float(p50[2]), 1), "task_ms_p50": round(float(p50[3]), 1)}
 
 
+def form_name(form) -> str:
+    """A transformer's prefill dtype or decode weight form as the parameter value that selects it."""
+    return "weights" if form is None else str(form).removeprefix("torch.")
+
+
 def model_call_means(before: dict, after: dict) -> dict:
     """Per model call over the measured window (all tasks): where the time goes (VQ encoding, context
     prefill, the task at the tip) and how many tokens each call encoded, reused and generated."""
@@ -184,6 +189,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
     from rclpy.parameter import Parameter
 
+    from doe_ros.model.bench import host_info
     from doe_ros.ros.bringup import NODE_CLASSES, create_nodes, executor_threads
 
     context = Context()
@@ -251,7 +257,13 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             "predictor_horizon": horizon, "published_frames": published,
             "rss_mib_after_warmup": round(rss0 / 2**20, 1), "rss_mib_end": round(rss1 / 2**20, 1),
             "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2), "rss_mib_trace": rss_trace,
-            "num_threads": int(threads), "model_threads": nodes[0].session.threads, "prefill_dtype": prefill_dtype, "decode_weights": decode_weights, "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value, "nodes": {}, "session": nodes[0].session.snapshot(),
+            "host": host_info(), "num_threads": int(threads), "model_threads": nodes[0].session.threads,
+            "prefill_dtype": prefill_dtype, "decode_weights": decode_weights,
+            # what `auto` chose on this CPU, in the parameters' names ('weights': the weights as loaded)
+            "prefill_form": form_name(model.transformer.prefill_dtype),
+            "decode_form": form_name(model.transformer.decode_weights),
+            "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value, "nodes": {},
+            "session": nodes[0].session.snapshot(),
             "model_calls": model_call_means(totals0, dict(model.totals)), "model_alone": alone,
         }
         for node in nodes:

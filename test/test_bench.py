@@ -44,3 +44,23 @@ def test_model_alone_times_steady_state_calls_and_resets_the_stream(tiny, task):
     last = tiny.last_stats  # the last timed call: one new frame after a full history kept in the cache
     assert last.frames_encoded == 1 and last.tokens_reused > 0 and last.tokens_trimmed > 0
     assert tiny.stream.frames == [] and tiny.stream.cache.length == 0  # the nodes start on a clean stream
+
+
+def test_host_info_names_the_cpu_and_the_flags_that_pick_kernels(monkeypatch):
+    from doe_ros.model import bench, transformer
+
+    info = bench.host_info()
+    assert set(info) == {"cpu", "cpus", "simd", "torch"} and info["cpus"] >= 1
+    assert set(info["simd"]) <= set(bench.SIMD_FLAGS)
+    fake = {"model": "Test CPU", "flags": ["fpu", "avx2", "avx512_bf16"]}
+    monkeypatch.setattr(bench, "cpu_info", lambda: fake)
+    monkeypatch.setattr(transformer, "cpu_info", lambda: fake)
+    assert bench.host_info()["simd"] == ["avx2", "avx512_bf16"] and bench.host_info()["cpu"] == "Test CPU"
+    assert transformer.auto_prefill_dtype("cpu", torch.float32) == torch.bfloat16  # native bf16: prefills in bf16
+    fake["flags"] = ["avx2"]
+    assert transformer.auto_prefill_dtype("cpu", torch.float32) is None  # emulated bf16 is slower: stay exact
+
+
+def test_form_names_are_the_parameter_values():
+    bench_nodes = _load("bench_nodes")
+    assert [bench_nodes.form_name(f) for f in (None, torch.bfloat16, "int8")] == ["weights", "bfloat16", "int8"]

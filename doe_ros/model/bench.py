@@ -6,6 +6,7 @@ our numbers are measured. Wall-clock numbers are for people and JSON files; test
 
 from __future__ import annotations
 
+import os
 import statistics
 import tempfile
 import time
@@ -16,11 +17,23 @@ import torch
 
 from doe_ros.model.checkpoint import load_transformer
 from doe_ros.model.config import DoeConfig
-from doe_ros.model.transformer import DoeTransformer, TransformerConfig, auto_decode_weights, auto_prefill_dtype
+from doe_ros.model.transformer import (DoeTransformer, TransformerConfig, auto_decode_weights, auto_prefill_dtype,
+                                       cpu_info)
 
 # the shipped built-in model's decoder (7552-id compact vocabulary, 256 wide, 6 layers), with qk-norm in HF's
 # [heads, head_dim] form so both implementations load the very same save_pretrained folder
 BUILTIN_BENCH_CONFIG = replace(DoeConfig.builtin().transformer, qk_norm_shape="heads")
+
+
+SIMD_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_int8")  # what decides the CPU kernels
+
+
+def host_info() -> dict:
+    """Where a benchmark ran, for its report: CPU model, cores, the SIMD flags that pick kernels, torch.
+    The same VM type comes with CPUs ~1.7-3x apart per core (README), so a report must say which."""
+    cpu = cpu_info()
+    return {"cpu": cpu["model"], "cpus": os.cpu_count(), "simd": [f for f in SIMD_FLAGS if f in cpu["flags"]],
+            "torch": torch.__version__}
 
 
 @dataclass(frozen=True)
@@ -159,7 +172,7 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
         "bench": bench.to_dict(),
         "params": ours.num_parameters(),
         "threads": torch.get_num_threads(),
-        "torch": torch.__version__,
+        "host": host_info(),
         "timing": "decode: median step interval over all repeats, ours and HF interleaved; prefill: best of repeats",
     }
     log(f"model {ours.num_parameters() / 1e6:.1f}M params, {config.num_hidden_layers} layers, "

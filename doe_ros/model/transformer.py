@@ -291,12 +291,29 @@ def auto_prefill_dtype(device: torch.device | str, weight_dtype: torch.dtype) ->
     else None (on GPUs the weights are bf16/fp16 already; without AVX512-BF16 bf16 is emulated, slower)."""
     if torch.device(device).type != "cpu" or weight_dtype != torch.float32:
         return None
+    flags = cpu_info()["flags"]  # empty where unknown (not Linux): stay exact
+    return torch.bfloat16 if any(flag in flags for flag in BF16_CPU_FLAGS) else None
+
+
+def cpu_info() -> dict[str, object]:
+    """The first CPU's model name ("AMD EPYC" alone on some VMs: with its family and model numbers) and
+    feature flags from /proc/cpuinfo ({"model": "", "flags": []} elsewhere)."""
+    info: dict[str, object] = {"model": "", "flags": []}
+    fields: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo") as f:
-            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
-    except OSError:  # not Linux: no way to tell, stay exact
-        return None
-    return torch.bfloat16 if any(flag in flags for flag in BF16_CPU_FLAGS) else None
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key == "flags":
+                    info["flags"] = value.split()
+                    break
+                fields.setdefault(key, value.strip())
+    except OSError:
+        pass
+    if fields.get("model name"):
+        info["model"] = f"{fields['model name']} (family {fields.get('cpu family', '?')}, model {fields.get('model', '?')})"
+    return info
 
 
 PREFILL_DTYPE_NAMES = ("auto", "weights", "bfloat16")  # a parameter / CLI option's values
