@@ -1,12 +1,14 @@
 """Benchmark the live nodes: `.venv/bin/python bench/bench_nodes.py --duration 60 --json out/bench_nodes.json`.
 
 Runs `--nodes` (default perception, planner and predictor, like `bringup`, one shared model) in one
-process against a 30 Hz camera with 10 Hz odometry (published from a second process, as a camera driver
+process, on the executor `run_nodes` gives them (`bringup.make_executor`), against a 30 Hz camera with 10 Hz odometry (published from a second process, as a camera driver
 would) for `--duration` seconds after a warm-up, and reports
 per node the latency (image receipt -> publish) p50/p95, frames received/processed/dropped, the session's
 shared-work counters, and the process RSS after warm-up and at the end. Before the camera starts, the
 first node's model task is timed alone on the same frames (`model_alone`: no camera, executor or DDS),
-so a run's latencies can be set beside what the model costs on the CPU that day. The camera repeats the frames
+so a run's latencies can be set beside what the model costs on the CPU that day; `model_calls` has the
+means of the calls in the nodes, with `caller_waiting_pct`, the share of their time the model thread was
+off the CPU (with one model thread: waiting for the GIL or a core). The camera repeats the frames
 of a bundled bag (`--bag`; random pixels with `--bag ''`). `--model ''` (default) is the shipped
 built-in model; `--config tiny|builtin` uses a random-init model of that preset instead.
 """
@@ -125,8 +127,8 @@ def bag_frames(bag: Path) -> list[np.ndarray]:
 
 
 NODE_NAMES = ("perception", "planner", "predictor")
-CALL_KEYS = ("vq_ms", "context_ms", "task_ms", "total_ms", "tokens_encoded", "tokens_reused", "tokens_prompt",
-             "tokens_generated", "frames_encoded", "frames_restored")
+CALL_KEYS = ("vq_ms", "context_ms", "task_ms", "total_ms", "caller_cpu_ms", "tokens_encoded", "tokens_reused",
+             "tokens_prompt", "tokens_generated", "frames_encoded", "frames_restored")
 
 
 def model_alone(model, frames: list[np.ndarray], task: str, plan_reasoning: bool, history: int, horizon: int,
@@ -176,7 +178,12 @@ def model_call_means(before: dict, after: dict) -> dict:
     prefill, the task at the tip) and how many tokens each call encoded, reused and generated."""
     calls = after.get("calls", 0) - before.get("calls", 0)
     means = {k: round((after.get(k, 0) - before.get(k, 0)) / calls, 1) if calls else None for k in CALL_KEYS}
-    return {"calls": calls, **means}
+    # with one model thread: the share of a call's time its thread was off the CPU (waiting for the GIL
+    # held by the executor's Python, or for a core); with more threads also their joins
+    wall = after.get("total_ms", 0) - before.get("total_ms", 0)
+    cpu = after.get("caller_cpu_ms", 0) - before.get("caller_cpu_ms", 0)
+    waiting = round(100.0 * (1.0 - cpu / wall), 1) if wall > 0 else None
+    return {"calls": calls, **means, "caller_waiting_pct": waiting}
 
 
 def run(model: Path, duration: float, warmup: float, rate: float, history: int, horizon: int,
@@ -186,16 +193,16 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
     """The benchmark itself; returns the JSON report."""
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.parameter import Parameter
 
     from doe_ros.model.bench import host_info
-    from doe_ros.ros.bringup import NODE_CLASSES, create_nodes, executor_threads
+    from doe_ros.ros.bringup import NODE_CLASSES, create_nodes, make_executor
 
     context = Context()
     rclpy.init(context=context)
     classes = tuple(c for name, c in zip(NODE_NAMES, NODE_CLASSES) if name in node_names)  # bringup's order
-    executor = MultiThreadedExecutor(num_threads=executor_threads(len(classes)), context=context)
+    executor = make_executor(len(classes), context)  # what run_nodes spins them on
     nodes = []
     camera = None
 

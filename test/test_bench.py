@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from doe_ros.model.config import DoeConfig
+from doe_ros.model.frame import Frame
 from doe_ros.model.world_model import DoeWorldModel
 
 BENCH = Path(__file__).resolve().parents[1] / "bench"
@@ -64,3 +65,23 @@ def test_host_info_names_the_cpu_and_the_flags_that_pick_kernels(monkeypatch):
 def test_form_names_are_the_parameter_values():
     bench_nodes = _load("bench_nodes")
     assert [bench_nodes.form_name(f) for f in (None, torch.bfloat16, "int8")] == ["weights", "bfloat16", "int8"]
+
+
+def test_model_calls_report_the_callers_cpu_time_and_the_share_it_waited(tiny):
+    bench_nodes = _load("bench_nodes")
+    cfg = tiny.config
+    rng = np.random.default_rng(1)
+    before = dict(tiny.totals)
+    tiny.plan([Frame(rng.integers(0, 256, (cfg.image_height, cfg.image_width, 3), dtype=np.uint8), 10**9)],
+              reason=False)
+    s = tiny.last_stats
+    # one torch thread: the call's compute ran on the calling thread, and never took longer than the wall time
+    assert 0 < s.caller_cpu_ms <= s.total_ms + 1.0
+    means = bench_nodes.model_call_means(before, dict(tiny.totals))
+    assert means["calls"] == 1 and means["caller_cpu_ms"] == round(s.caller_cpu_ms, 1)
+    tiny.reset()
+    # the waiting share is over the whole window: 2 calls of 100 ms wall with 150 ms of CPU in all -> 25%
+    window = bench_nodes.model_call_means({"calls": 1, "total_ms": 50, "caller_cpu_ms": 50},
+                                          {"calls": 3, "total_ms": 250, "caller_cpu_ms": 200})
+    assert window["calls"] == 2 and window["caller_waiting_pct"] == 25.0 and window["total_ms"] == 100.0
+    assert bench_nodes.model_call_means({}, {})["caller_waiting_pct"] is None

@@ -155,6 +155,10 @@ class CallStats:
     context_ms: float = 0.0
     task_ms: float = 0.0
     total_ms: float = 0.0
+    # CPU time of the calling thread during the call: with one torch thread all of the model's compute, so
+    # total_ms - caller_cpu_ms is time the call waited (for the GIL, or for a core); torch's extra intra-op
+    # threads are not counted in it
+    caller_cpu_ms: float = 0.0
 
     def to_dict(self) -> dict:
         """Plain dict (for /diagnostics and benchmarks)."""
@@ -397,11 +401,13 @@ class DoeWorldModel:
     def _begin(self, task: str) -> CallStats:
         stats = CallStats(task=task)
         stats._t0 = time.perf_counter()  # type: ignore[attr-defined]
+        stats._cpu0 = time.thread_time()  # type: ignore[attr-defined]
         return stats
 
     def _end(self, stats: CallStats) -> None:
         stats.total_ms = _ms(stats._t0)  # type: ignore[attr-defined]
-        del stats._t0  # type: ignore[attr-defined]
+        stats.caller_cpu_ms = (time.thread_time() - stats._cpu0) * 1000.0  # type: ignore[attr-defined]
+        del stats._t0, stats._cpu0  # type: ignore[attr-defined]
         self.last_stats = stats
         for k, v in stats.to_dict().items():
             if isinstance(v, (int, float)) and not isinstance(v, bool):

@@ -1,7 +1,10 @@
 """bringup: perception, planner and predictor in one process, sharing one DriveSession (one model).
 
 Python composition = several nodes on one MultiThreadedExecutor (ros2/examples `composed.py`); this
-replaces a launch file and a component container, neither of which exists as a wheel. Every node
+replaces a launch file and a component container, neither of which exists as a wheel. A node alone
+(`ros2 run doe_ros planner`) spins on a SingleThreadedExecutor: none of its callbacks blocks (inference
+runs on the node's worker thread), and the executor's own Python work between callbacks holds the GIL
+the model thread needs between its ops (see `make_executor`). Every node
 executable goes through `run_nodes`: the Jazzy demo init/spin/shutdown block, one error line and exit
 code 1 for what a user can get wrong (checkpoint, parameter), and the teardown order that does not abort
 at exit (executor, nodes, context). SIGINT and SIGTERM end the spin with exit code 0: our own handlers only
@@ -20,7 +23,7 @@ from typing import Any
 import rclpy
 from rclpy.context import Context
 from rclpy.exceptions import NameValidationException, ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from doe_ros.errors import UserError
@@ -30,8 +33,8 @@ from doe_ros.ros.planner import PlannerNode
 from doe_ros.ros.predictor import PredictorNode
 
 NODE_CLASSES: tuple[type[CameraNode], ...] = (PerceptionNode, PlannerNode, PredictorNode)
-# Each node's inference callback may block on the shared model lock; two more threads keep the camera,
-# odometry and diagnostics callbacks running meanwhile.
+# Several nodes: one executor thread per node plus two, so that the callbacks of one node never wait for
+# another's (their inference runs on the nodes' own worker threads, not in callbacks).
 SPARE_THREADS = 2
 SPIN_POLL_S = 0.1  # how often the spin loop looks at the stop flag set by SIGINT/SIGTERM
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -40,6 +43,22 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 def executor_threads(n_nodes: int) -> int:
     """Threads for a MultiThreadedExecutor running `n_nodes` camera nodes."""
     return n_nodes + SPARE_THREADS
+
+
+def make_executor(n_nodes: int, context: Context | None = None) -> Executor:
+    """The executor of `n_nodes` camera nodes: a SingleThreadedExecutor for one, else a MultiThreadedExecutor
+    with `executor_threads(n_nodes)` threads.
+
+    A camera node's callbacks only store frames, odometry and questions and swap settings; none waits for
+    the model. Per event, rclpy's MultiThreadedExecutor runs more Python than the single-threaded one
+    (the callback goes to a thread pool, whose completion wakes the spin loop again), and all of it holds the
+    GIL the model thread needs between its torch ops: with a 30 Hz camera the planner's model thread waited
+    for 6.3-6.7% of each call with it and 2.9-3.7% with the single-threaded executor (`doe-ros bench nodes`,
+    `caller_waiting_pct`, 1 model thread, 2 cores).
+    """
+    if n_nodes == 1:
+        return SingleThreadedExecutor(context=context)
+    return MultiThreadedExecutor(num_threads=executor_threads(n_nodes), context=context)
 
 
 def create_nodes(context: Context | None = None, classes: tuple[type[CameraNode], ...] = NODE_CLASSES,
@@ -61,7 +80,7 @@ def run_nodes(program: str, classes: tuple[type[CameraNode], ...], args: list[st
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in STOP_SIGNALS}
-    executor = MultiThreadedExecutor(num_threads=executor_threads(len(classes)))
+    executor = make_executor(len(classes))
     nodes: list[CameraNode] = []
     code = 0
     try:

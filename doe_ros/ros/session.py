@@ -243,6 +243,7 @@ class DriveSession:
         self.stats = SessionStats()
         self._users = 0
         self._model_lock = threading.RLock()  # describe() runs inside plan()
+        self._config_lock = threading.Lock()  # read-modify-write of the model's config (set_sampling)
         self._state = threading.Condition()  # guards entries, history and odometry
         self._entries: OrderedDict[int, _Entry] = OrderedDict()
         self._history: deque[_Entry] = deque(maxlen=2 * self.history_frames)
@@ -424,10 +425,16 @@ class DriveSession:
         return asdict(self.model.config.sampling)
 
     def set_sampling(self, changes: dict[str, Any]) -> None:
-        """Change the shared model's sampling settings (e.g. describe_temperature); applies to later calls."""
+        """Change the shared model's sampling settings (e.g. describe_temperature); never waits for the model.
+
+        The model's config is swapped in one assignment (the model reads its sampling settings afresh for
+        each generation, so a call in flight takes the change from its next one). Not under the model lock: a
+        parameter callback holding up the executor for a model call (up to seconds for a description) would
+        keep camera frames and odometry waiting too.
+        """
         if not changes:
             return
-        with self._model_lock:
+        with self._config_lock:  # two nodes' parameter callbacks: neither change is lost
             config = self.model.config
             self.model.config = config.with_changes(sampling=replace(config.sampling, **changes))
 

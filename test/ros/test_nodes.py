@@ -265,6 +265,22 @@ def _node_process(name: str, model_dir: Path, *extra: str) -> subprocess.Popen:
         env=dict(os.environ, OMP_NUM_THREADS="1"))  # three processes share the cores
 
 
+def test_a_node_alone_spins_single_threaded_and_several_share_a_multithreaded_executor(ros):
+    """`ros2 run doe_ros planner` spins one node on a SingleThreadedExecutor (no callback of it blocks; less
+    Python per event holding the model thread's GIL); bringup's nodes get a MultiThreadedExecutor."""
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+
+    from doe_ros.ros.bringup import executor_threads, make_executor
+
+    alone, shared = make_executor(1, ros.context), make_executor(3, ros.context)
+    try:
+        assert type(alone) is SingleThreadedExecutor
+        assert isinstance(shared, MultiThreadedExecutor) and shared._executor._max_workers == executor_threads(3)
+    finally:
+        alone.shutdown()
+        shared.shutdown()
+
+
 def test_three_nodes_as_separate_processes(ros, wait_for, tmp_path, model_dir):
     from doe_ros.ros.demo import LockstepReplay
 

@@ -144,6 +144,29 @@ def test_sampling_settings_change_the_shared_model(session):
     assert session.sampling_defaults()["image_top_k"] == 4
 
 
+def test_sampling_changes_do_not_wait_for_a_model_call_in_flight(session):
+    """A parameter callback runs on the executor: it must not wait for the model (seconds for a description)."""
+    busy, release = threading.Event(), threading.Event()
+
+    def model_call():  # holds the model as describe/plan/answer do
+        with session._model_lock:
+            busy.set()
+            release.wait(30)
+
+    worker = threading.Thread(target=model_call)
+    worker.start()
+    try:
+        assert busy.wait(10)
+        setter = threading.Thread(target=session.set_sampling, args=({"answer_top_k": 2},))
+        setter.start()
+        setter.join(5)
+        assert not setter.is_alive(), "set_sampling waited for the model call in flight"
+        assert session.model.config.sampling.answer_top_k == 2
+    finally:
+        release.set()
+        worker.join()
+
+
 def test_missing_and_corrupt_checkpoints_name_the_path(tmp_path, model_dir):
     missing = tmp_path / "nope"
     with pytest.raises(UserError, match=f"model checkpoint '{missing}' does not exist"):
