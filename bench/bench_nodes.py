@@ -188,7 +188,7 @@ def model_call_means(before: dict, after: dict) -> dict:
 
 def run(model: Path, duration: float, warmup: float, rate: float, history: int, horizon: int,
         hw: tuple[int, int], frames: list[np.ndarray] | None = None, node_names: tuple[str, ...] = NODE_NAMES,
-        plan_reasoning: bool = True, threads: int = 1, prefill_dtype: str = "auto", decode_weights: str = "auto",
+        plan_reasoning: bool = True, threads: int = 0, prefill_dtype: str = "auto", decode_weights: str = "auto",
         fresh_frame_wait: float | None = None) -> dict:
     """The benchmark itself; returns the JSON report."""
     import rclpy
@@ -315,8 +315,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--horizon", type=int, default=2, help="predictor horizon")
     p.add_argument("--size", type=int, nargs=2, default=[360, 640], metavar=("H", "W"),
                    help="camera image size of random pixels (a bag keeps its own)")
-    p.add_argument("--threads", type=int, default=1,
-                   help="num_threads parameter: torch CPU threads of the process (0 = the nodes' auto: one per core less one)")
+    p.add_argument("--threads", type=int, default=0,
+                   help="num_threads parameter: torch CPU threads of the process (0 = the nodes' default: one per core)")
     p.add_argument("--prefill-dtype", default="auto", choices=PREFILL_DTYPE_NAMES,
                    help="prefill_dtype parameter (auto: bf16 matmuls in prefills on a CPU with native bf16)")
     p.add_argument("--decode-weights", default="auto", choices=DECODE_WEIGHTS_NAMES,

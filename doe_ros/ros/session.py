@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 import threading
 import time
 from collections import OrderedDict, deque
@@ -65,7 +64,7 @@ class SessionConfig:
     history_frames: int = 5
     history_period: float = 0.5
     plan_reasoning: bool = True         # plan via description + action in words (Doe-1), else from the image
-    num_threads: int = 0                # torch intra-op threads for the process (0: auto_threads())
+    num_threads: int = 0                # torch intra-op threads for the process (0: one per core)
 
     @classmethod
     def from_params(cls, params: dict[str, Any]) -> SessionConfig:
@@ -73,22 +72,18 @@ class SessionConfig:
         return cls(**{f.name: params[f.name] for f in fields(cls) if f.name in params})
 
 
-def auto_threads(default: int, env: dict[str, str] | None = None) -> int:
-    """The model's intra-op threads for `num_threads` 0: torch's `default` (one per core) less one, at least 1,
-    so the camera driver, DDS and the executor thread keep a core; `default` itself when OMP_NUM_THREADS is set
-    (the user chose). A parallel region waits for its slowest thread, and one preempted by a camera callback
-    stalls the rest: on 2 cores with a 30 Hz camera, the direct planner's p95 was 244 / 302 ms with 1 thread
-    vs 340 / 318 ms with 2 (A/B pairs; alone, 2 threads are 1.4-1.7x faster), perception's 1194 vs 1298 ms."""
-    env = os.environ if env is None else env
-    if env.get("OMP_NUM_THREADS"):
-        return default
-    return max(1, default - 1)
-
-
 @functools.cache
 def _torch_default_threads() -> int:
-    """torch's intra-op thread count when the first session of the process asks (before any session set it; later
-    sessions in the process, e.g. tests, must not take one less each time)."""
+    """The model's intra-op threads for `num_threads` 0: torch's count when the first session of the process asks
+    (one per core, OMP_NUM_THREADS when set), before any session set its own (a later session in the process
+    must not inherit an explicit count of an earlier one).
+
+    All cores, with a node's callbacks off the model's way (a lone node's SingleThreadedExecutor, see
+    bringup.make_executor): on 2 cores with a 30 Hz camera the direct planner answered in p50 111-134 /
+    p95 148-164 ms with 2 threads vs 171-173 / 191-205 ms with 1 (interleaved `doe-ros bench nodes` runs);
+    perception and the three nodes of bringup were the same within noise. On a MultiThreadedExecutor two
+    threads were the slower setting (p95 256-435 ms): its Python kept the model thread waiting for the GIL for
+    26-33% of a call, and the second intra-op thread idled with it."""
     import torch
 
     return torch.get_num_threads()
@@ -230,7 +225,7 @@ class DriveSession:
 
     def __init__(self, config: SessionConfig):
         self.config = config
-        self.threads = config.num_threads or auto_threads(_torch_default_threads())
+        self.threads = config.num_threads or _torch_default_threads()
         self.use_threads()
         self.model_path = resolve_model_path(config.model_path)
         self.model = load_model(self.model_path, config.device, config.dtype, config.prefill_dtype,
@@ -439,8 +434,8 @@ class DriveSession:
             self.model.config = config.with_changes(sampling=replace(config.sampling, **changes))
 
     def use_threads(self) -> None:
-        """Give the calling thread the session's torch thread count (`threads`: `num_threads`, or auto_threads
-        for 0); call it once in every thread that runs the model. OpenMP keeps the count per thread: one set in
+        """Give the calling thread the session's torch thread count (`threads`: `num_threads`, or torch's
+        count for 0); call it once in every thread that runs the model. OpenMP keeps the count per thread: one set in
         the constructor's thread does not reach the node workers, which start with OMP_NUM_THREADS (or all
         cores) instead."""
         import torch

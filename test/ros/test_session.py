@@ -13,7 +13,7 @@ from doe_ros.errors import UserError
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.world_model import DoeWorldModel
 from doe_ros.model.pose import relative_pose
-from doe_ros.ros.session import (DriveSession, OdometryBuffer, SessionConfig, _torch_default_threads, auto_threads,
+from doe_ros.ros.session import (DriveSession, OdometryBuffer, SessionConfig, _torch_default_threads,
                                   resolve_model_path)
 
 NS = 1_000_000_000
@@ -215,17 +215,12 @@ def test_a_node_joins_the_frame_another_node_works_on(session):
     assert session.received_at(a) == 1.0
 
 
-def test_auto_threads_leave_a_core_to_the_camera_and_ros_unless_the_user_chose():
-    assert [auto_threads(n, env={}) for n in (1, 2, 8)] == [1, 1, 7]
-    assert auto_threads(4, env={"OMP_NUM_THREADS": "4"}) == 4  # the user's setting stands
-
-
 def test_session_threads_reach_every_thread_that_runs_the_model(model_dir):
     import torch
 
     before = torch.get_num_threads()
     try:
-        for asked, expected in ((0, auto_threads(_torch_default_threads())), (3, 3)):
+        for asked, expected in ((0, _torch_default_threads()), (3, 3)):
             s = DriveSession.get_or_create(SessionConfig(model_path=str(model_dir), num_threads=asked))
             try:
                 seen = []
