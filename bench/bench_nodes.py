@@ -1,9 +1,9 @@
 """Benchmark the live nodes: `.venv/bin/python bench/bench_nodes.py --duration 60 --json out/bench_nodes.json`.
 
 Runs `--nodes` (default perception, planner and predictor, like `bringup`, one shared model) in one
-process, on the executor `run_nodes` gives them (`bringup.make_executor`), against a 30 Hz camera with 10 Hz odometry (published from a second process, as a camera driver
-would) for `--duration` seconds after a warm-up, and reports
-per node the latency (image receipt -> publish) p50/p95, frames received/processed/dropped, the session's
+process, on the executor `run_nodes` gives them (`bringup.make_executor`), against a 30 Hz camera with
+10 Hz odometry (published from a second process, as a camera driver would) for `--duration` seconds after
+a warm-up, and reports per node the latency (image receipt -> publish) p50/p95, frames received/processed/dropped, the session's
 shared-work counters, and the process RSS after warm-up and at the end. Before the camera starts, the
 first node's model task is timed alone on the same frames (`model_alone`: no camera, executor or DDS),
 so a run's latencies can be set beside what the model costs on the CPU that day; `model_calls` has the
@@ -316,7 +316,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=int, nargs=2, default=[360, 640], metavar=("H", "W"),
                    help="camera image size of random pixels (a bag keeps its own)")
     p.add_argument("--threads", type=int, default=0,
-                   help="num_threads parameter: torch CPU threads of the process (0 = the nodes' default: one per core)")
+                   help="num_threads parameter: torch CPU threads of the process (0: the nodes' default, one per core)")
     p.add_argument("--prefill-dtype", default="auto", choices=PREFILL_DTYPE_NAMES,
                    help="prefill_dtype parameter (auto: bf16 matmuls in prefills on a CPU with native bf16)")
     p.add_argument("--decode-weights", default="auto", choices=DECODE_WEIGHTS_NAMES,

@@ -54,7 +54,9 @@ def make_executor(n_nodes: int, context: Context | None = None) -> Executor:
     (the callback goes to a thread pool, whose completion wakes the spin loop again), and all of it holds the
     GIL the model thread needs between its torch ops: with a 30 Hz camera the planner's model thread waited
     for 6.3-6.7% of each call with it and 2.9-3.7% with the single-threaded executor (`doe-ros bench nodes`,
-    `caller_waiting_pct`, 1 model thread, 2 cores).
+    `caller_waiting_pct`, 1 model thread, 2 cores); with 2 model threads 26-33% vs 11-13%, and the direct
+    planner's p95 was 256-435 vs 148-164 ms. For bringup's three nodes the executor made no difference
+    (their workers wait for each other's GIL far more); it keeps the MultiThreadedExecutor.
     """
     if n_nodes == 1:
         return SingleThreadedExecutor(context=context)
