@@ -15,7 +15,7 @@
     history_frames: 5              # 1..16 frames of context (the model keeps at most its own number)
     history_period: 0.5            # s between history frames (the model's 2 Hz frame period)
     plan_reasoning: true           # plan via description + action in words (Doe-1); false = from the image
-    num_threads: 0                 # torch CPU threads for the process, 0 = one per core (OMP_NUM_THREADS when set)
+    num_threads: 0                 # torch CPU threads, 0 = one per core for a node alone, one less for bringup
     image_topic: camera/front/image_raw   # + camera/front/image_raw/compressed (image_transport)
     odom_topic: odom
     max_rate: 0.0                  # Hz, 0 = every frame the model can keep up with

@@ -214,11 +214,11 @@ class CameraNode(Node, metaclass=ABCMeta):
 
     def _work(self) -> None:
         """The inference worker: jobs first, then the newest frame; at most `max_rate` frames a second."""
-        self.session.use_threads()
         next_start = 0.0
         while not self._stop.is_set():
             self._wake.wait()
             self._wake.clear()
+            self.session.use_threads()  # per wake-up: the auto count follows the nodes that joined the session
             while self._jobs and not self._stop.is_set():
                 job = self._jobs.popleft()
                 try:

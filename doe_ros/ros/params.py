@@ -154,8 +154,8 @@ SESSION = [
     ),
     ParamSpec(
         "num_threads", 0,
-        "intra-op CPU threads of the model, process-wide (0 = torch's count: one per core, OMP_NUM_THREADS "
-        "when set)",
+        "intra-op CPU threads of the model, process-wide (0 = auto: one per core for a node alone, one less "
+        "(at least 1) when several nodes share the process; OMP_NUM_THREADS when set)",
         (0, 256), read_only=True,
     ),
 ]

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import threading
 import time
 from collections import OrderedDict, deque
@@ -64,7 +65,7 @@ class SessionConfig:
     history_frames: int = 5
     history_period: float = 0.5
     plan_reasoning: bool = True         # plan via description + action in words (Doe-1), else from the image
-    num_threads: int = 0                # torch intra-op threads for the process (0: one per core)
+    num_threads: int = 0                # torch intra-op threads for the process (0: auto_threads())
 
     @classmethod
     def from_params(cls, params: dict[str, Any]) -> SessionConfig:
@@ -72,18 +73,28 @@ class SessionConfig:
         return cls(**{f.name: params[f.name] for f in fields(cls) if f.name in params})
 
 
+def auto_threads(default: int, nodes: int, env: dict[str, str] | None = None) -> int:
+    """The model's intra-op threads for `num_threads` 0, for a session shared by `nodes` nodes: torch's
+    `default` (one per core) for a node alone; one less, at least 1, when several nodes share the process
+    (bringup); `default` itself whenever OMP_NUM_THREADS is set (the user chose).
+
+    A node alone spins on a SingleThreadedExecutor (bringup.make_executor), whose Python leaves the model
+    thread the GIL: on 2 cores with a 30 Hz camera the direct planner answered in p50 111-134 / p95 148-164 ms
+    with 2 threads vs 171-173 / 191-205 ms with 1 (interleaved `doe-ros bench nodes` runs). bringup's nodes
+    spin on a MultiThreadedExecutor, which kept a model thread waiting for the GIL for 26-33% of a call at 2
+    threads (p95 256-435 ms), and their workers take turns with each other: `make demo` took 246 s with 1
+    thread vs 272 and 324 s with 2."""
+    env = os.environ if env is None else env
+    if nodes <= 1 or env.get("OMP_NUM_THREADS"):
+        return default
+    return max(1, default - 1)
+
+
 @functools.cache
 def _torch_default_threads() -> int:
-    """The model's intra-op threads for `num_threads` 0: torch's count when the first session of the process asks
-    (one per core, OMP_NUM_THREADS when set), before any session set its own (a later session in the process
-    must not inherit an explicit count of an earlier one).
-
-    All cores, with a node's callbacks off the model's way (a lone node's SingleThreadedExecutor, see
-    bringup.make_executor): on 2 cores with a 30 Hz camera the direct planner answered in p50 111-134 /
-    p95 148-164 ms with 2 threads vs 171-173 / 191-205 ms with 1 (interleaved `doe-ros bench nodes` runs);
-    perception and the three nodes of bringup were the same within noise. On a MultiThreadedExecutor two
-    threads were the slower setting (p95 256-435 ms): its Python kept the model thread waiting for the GIL for
-    26-33% of a call, and the second intra-op thread idled with it."""
+    """torch's intra-op thread count (one per core, OMP_NUM_THREADS when set) when the first session of the
+    process asks, before any session set its own (a later session in the process, e.g. in tests, must not
+    inherit an explicit count of an earlier one)."""
     import torch
 
     return torch.get_num_threads()
@@ -225,7 +236,7 @@ class DriveSession:
 
     def __init__(self, config: SessionConfig):
         self.config = config
-        self.threads = config.num_threads or _torch_default_threads()
+        self._users = 0
         self.use_threads()
         self.model_path = resolve_model_path(config.model_path)
         self.model = load_model(self.model_path, config.device, config.dtype, config.prefill_dtype,
@@ -236,7 +247,6 @@ class DriveSession:
         self.history_frames = min(config.history_frames, int(self.model.config.history_frames))
         self.plan_dt_s = float(self.model.config.step_s)
         self.stats = SessionStats()
-        self._users = 0
         self._model_lock = threading.RLock()  # describe() runs inside plan()
         self._config_lock = threading.Lock()  # read-modify-write of the model's config (set_sampling)
         self._state = threading.Condition()  # guards entries, history and odometry
@@ -433,11 +443,16 @@ class DriveSession:
             config = self.model.config
             self.model.config = config.with_changes(sampling=replace(config.sampling, **changes))
 
+    @property
+    def threads(self) -> int:
+        """The model's torch threads: `num_threads`, or for 0 auto_threads for the nodes sharing the session now."""
+        return self.config.num_threads or auto_threads(_torch_default_threads(), self._users)
+
     def use_threads(self) -> None:
-        """Give the calling thread the session's torch thread count (`threads`: `num_threads`, or torch's
-        count for 0); call it once in every thread that runs the model. OpenMP keeps the count per thread: one set in
-        the constructor's thread does not reach the node workers, which start with OMP_NUM_THREADS (or all
-        cores) instead."""
+        """Give the calling thread the session's torch thread count (`threads`); call it in every thread that
+        runs the model, again when nodes may have joined (0.3 us a call). OpenMP keeps the count per thread: one
+        set in the constructor's thread does not reach the node workers, which start with OMP_NUM_THREADS (or
+        all cores) instead."""
         import torch
 
         torch.set_num_threads(self.threads)

@@ -13,7 +13,7 @@ from doe_ros.errors import UserError
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.world_model import DoeWorldModel
 from doe_ros.model.pose import relative_pose
-from doe_ros.ros.session import (DriveSession, OdometryBuffer, SessionConfig, _torch_default_threads,
+from doe_ros.ros.session import (DriveSession, OdometryBuffer, SessionConfig, _torch_default_threads, auto_threads,
                                   resolve_model_path)
 
 NS = 1_000_000_000
@@ -213,6 +213,29 @@ def test_a_node_joins_the_frame_another_node_works_on(session):
     assert session.shared_frame(a, newer_than=None) is None  # its own frame is already there
     assert session.has_frame(a) and not session.has_frame(a + 1)  # a second node need not decode frame a again
     assert session.received_at(a) == 1.0
+
+
+def test_auto_threads_take_every_core_for_a_node_alone_and_leave_one_when_nodes_share_the_process():
+    assert [auto_threads(n, 1, env={}) for n in (1, 2, 8)] == [1, 2, 8]
+    assert [auto_threads(n, 3, env={}) for n in (1, 2, 8)] == [1, 1, 7]
+    assert auto_threads(4, 3, env={"OMP_NUM_THREADS": "4"}) == 4  # the user's setting stands
+
+
+def test_session_threads_follow_the_nodes_that_share_it(model_dir, monkeypatch):
+    from doe_ros.ros import session as session_module
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr(session_module, "_torch_default_threads", lambda: 4)
+    config = SessionConfig(model_path=str(model_dir))
+    first = DriveSession.get_or_create(config)
+    try:
+        assert first.threads == 4  # a node alone (ros2 run doe_ros planner)
+        second = DriveSession.get_or_create(config)
+        assert second is first and first.threads == 3  # bringup: a core for the other nodes' callbacks
+        second.release()
+        assert first.threads == 4
+    finally:
+        first.release()
 
 
 def test_session_threads_reach_every_thread_that_runs_the_model(model_dir):
