@@ -3,13 +3,13 @@
 Runs `--nodes` (default perception, planner and predictor, like `bringup`, one shared model) in one
 process, on the executor `run_nodes` gives them (`bringup.make_executor`), against a 30 Hz camera with
 10 Hz odometry (published from a second process, as a camera driver would) for `--duration` seconds after
-a warm-up, and reports per node the latency (image receipt -> publish) p50/p95, frames received/processed/dropped, the session's
-shared-work counters, and the process RSS after warm-up and at the end. Before the camera starts, the
-first node's model task is timed alone on the same frames (`model_alone`: no camera, executor or DDS),
-so a run's latencies can be set beside what the model costs on the CPU that day; `model_calls` has the
-means of the calls in the nodes, with `caller_waiting_pct`, the share of their time the model thread was
-off the CPU (with one model thread: waiting for the GIL or a core). The camera repeats the frames
-of a bundled bag (`--bag`; random pixels with `--bag ''`). `--model ''` (default) is the shipped
+a warm-up, and reports per node the latency (image receipt -> publish) p50/p95, frames
+received/processed/dropped, the session's shared-work counters, and the process RSS after warm-up and at
+the end. Before the camera starts, the first node's model task is timed alone on the same frames
+(`model_alone`: no camera, executor or DDS), so a run's latencies can be set beside what the model costs
+on the CPU that day; `model_calls` has the means of the calls in the nodes, with `caller_waiting_pct`, the
+share of their time the model thread was off the CPU (with one model thread: waiting for the GIL or a
+core). The camera repeats the frames of a bundled bag (`--bag`; random pixels with `--bag ''`). `--model ''` (default) is the shipped
 built-in model; `--config tiny|builtin` uses a random-init model of that preset instead.
 """
 
@@ -168,11 +168,6 @@ def model_alone(model, frames: list[np.ndarray], task: str, plan_reasoning: bool
             "prefill_ms_p50": round(float(p50[2]), 1), "task_ms_p50": round(float(p50[3]), 1)}
 
 
-def form_name(form) -> str:
-    """A transformer's prefill dtype or decode weight form as the parameter value that selects it."""
-    return "weights" if form is None else str(form).removeprefix("torch.")
-
-
 def model_call_means(before: dict, after: dict) -> dict:
     """Per model call over the measured window (all tasks): where the time goes (VQ encoding, context
     prefill, the task at the tip) and how many tokens each call encoded, reused and generated."""
@@ -197,6 +192,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
     from rclpy.parameter import Parameter
 
     from doe_ros.model.bench import host_info
+    from doe_ros.model.transformer import form_name
     from doe_ros.ros.bringup import NODE_CLASSES, create_nodes, make_executor
 
     context = Context()

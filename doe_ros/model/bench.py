@@ -18,7 +18,7 @@ import torch
 from doe_ros.model.checkpoint import load_transformer
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.transformer import (DoeTransformer, TransformerConfig, auto_decode_weights, auto_prefill_dtype,
-                                       cpu_info)
+                                       cpu_info, form_name)
 
 # the shipped built-in model's decoder (7552-id compact vocabulary, 256 wide, 6 layers), with qk-norm in HF's
 # [heads, head_dim] form so both implementations load the very same save_pretrained folder
@@ -227,8 +227,7 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
         fns["hf"] = lambda: _hf_prefill(hf, long_prompt)
     lowp = auto_prefill_dtype(device, dtype)
     if lowp is not None:  # what DoeWorldModel.from_pretrained turns on here: bf16 matmuls in prefills
-        fns[f"ours_{str(lowp).removeprefix('torch.')}"] = lambda: _with_setting(ours.set_prefill_dtype, lowp,
-                                                                                 prefill_ours)
+        fns[f"ours_{form_name(lowp)}"] = lambda: _with_setting(ours.set_prefill_dtype, lowp, prefill_ours)
     t = _best_times(fns, bench.repeats, device)
     for name, seconds in t.items():
         report[f"{name}_prefill_tokens_per_s"] = bench.prefill_tokens / seconds

@@ -312,7 +312,8 @@ def cpu_info() -> dict[str, object]:
     except OSError:
         pass
     if fields.get("model name"):
-        info["model"] = f"{fields['model name']} (family {fields.get('cpu family', '?')}, model {fields.get('model', '?')})"
+        family, model = fields.get("cpu family", "?"), fields.get("model", "?")
+        info["model"] = f"{fields['model name']} (family {family}, model {model})"
     return info
 
 
@@ -334,6 +335,12 @@ def decode_weights_from_name(name: str) -> str | None:
     if name not in DECODE_WEIGHTS_NAMES:
         raise ValueError(f"decode weights {name!r}: expected one of {', '.join(DECODE_WEIGHTS_NAMES)}")
     return None if name == "weights" else name
+
+
+def form_name(form: torch.dtype | str | None) -> str:
+    """A prefill dtype or decode weight form as the parameter value that selects it (the inverse of
+    prefill_dtype_from_name / decode_weights_from_name): None -> 'weights', torch.bfloat16 -> 'bfloat16'."""
+    return "weights" if form is None else str(form).removeprefix("torch.")
 
 
 def auto_decode_weights(device: torch.device | str, weight_dtype: torch.dtype) -> str | None:
