@@ -9,8 +9,9 @@ the end. Before the camera starts, the first node's model task is timed alone on
 (`model_alone`: no camera, executor or DDS), so a run's latencies can be set beside what the model costs
 on the CPU that day; `model_calls` has the means of the calls in the nodes, with `caller_waiting_pct`, the
 share of their time the model thread was off the CPU (with one model thread: waiting for the GIL or a
-core). The camera repeats the frames of a bundled bag (`--bag`; random pixels with `--bag ''`). `--model ''` (default) is the shipped
-built-in model; `--config tiny|builtin` uses a random-init model of that preset instead.
+core). The camera repeats the frames of a bundled bag (`--bag`; random pixels with `--bag ''`).
+`--model ''` (default) is the shipped built-in model; `--config tiny|builtin` uses a random-init model of
+that preset instead.
 """
 
 from __future__ import annotations
