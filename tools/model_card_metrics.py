@@ -67,13 +67,18 @@ def vqa_tables(m: dict) -> list[str]:
 
 
 def video_table(m: dict) -> list[str]:
-    """PSNR/SSIM of imagined frames vs copying the last frame."""
+    """PSNR/SSIM of imagined frames vs copying the last frame, and the references in the model's token space."""
     v = m["video"]
     out = [f"Held-out samples scored: {m['num_scored']} (frames imagined along the GT plan, compared at the model's "
-           "input size).", "", "| | PSNR +0.5 s | PSNR +1.5 s | SSIM +0.5 s | SSIM +1.5 s |", "|---|---|---|---|---|"]
-    for name, key in (("model", "model"), ("copy last frame", "copy_last_frame")):
+           "input size).", "",
+           "| | PSNR +0.5 s | PSNR +1.5 s | SSIM +0.5 s | SSIM +1.5 s | codes matching +0.5 s | +1.5 s |",
+           "|---|---|---|---|---|---|---|"]
+    for name, key in (("model", "model"), ("copy last frame", "copy_last_frame"),
+                      ("copy last frame's codes", "copy_last_codes"), ("tokenizer round trip", "tokenizer")):
+        match = [v.get(f"{key}_code_match_{t}") for t in ("0.5s", "1.5s")]
         out.append(f"| {name} | {num(v[f'{key}_psnr_0.5s'])} | {num(v[f'{key}_psnr_1.5s'])} | "
-                   f"{num(v[f'{key}_ssim_0.5s'], 3)} | {num(v[f'{key}_ssim_1.5s'], 3)} |")
+                   f"{num(v[f'{key}_ssim_0.5s'], 3)} | {num(v[f'{key}_ssim_1.5s'], 3)} | "
+                   + " | ".join(num(x, pct=True) for x in match) + " |")
     return out
 
 

@@ -11,7 +11,11 @@ with its episode history (up to the model's `history_frames`, never across episo
 - vqa: descriptions (BLEU/ROUGE-L/CIDEr-D/METEOR, fact accuracy of `narrator.parse_facts` against the
   frame's facts) and answers to the frame's QA pairs (captions; keyword AP/AR on counterfactual pairs).
 - video: frames imagined along the GT plan vs the episode's real frames at +0.5 s and +1.5 s (PSNR, SSIM,
-  FID on an in-project random-conv extractor), beside the copy-last-frame baseline.
+  FID on an in-project random-conv extractor), beside the copy-last-frame baseline. With a model, two
+  references in its own token space say where the error comes from: `tokenizer` (the real frame through
+  the VQ and back: the best any predicted code grid can score) and `copy_last_codes` (the last frame's codes
+  decoded: "nothing changes" said in tokens), and `code_match` is the fraction of grid cells whose code
+  equals the real frame's (the imagined codes, and the last frame's).
 
 Writes `metrics.json` (and `report.md` with plots) into --out and prints the headline numbers as JSON.
 """
@@ -32,6 +36,9 @@ from doe_ros.errors import UserError
 
 TASKS = ("planning", "vqa", "video")
 IMAGINE_STEPS = (1, 3)          # imagined frames compared: +0.5 s and +1.5 s
+# (per-sample key prefix, name in metrics.json) of the imagined frames and the references beside them
+VIDEO_REFERENCES = (("", "model"), ("copy_last_", "copy_last_frame"), ("copy_last_codes_", "copy_last_codes"),
+                    ("tokenizer_", "tokenizer"))
 DESCRIPTION_FACTS = ("lane_index", "lane_count", "lead_present", "lead_distance", "lead_rel_speed")
 ACTION_FACTS = ("action",)      # stated by the action-in-words turn that follows the description
 CHUNKS_PER_WORKER = 4           # work items per worker: a balanced pool without losing context reuse
@@ -261,11 +268,24 @@ def _video_item(source: SampleSource, model, window: list, index: int) -> dict:
         item[f"copy_last_ssim_{k}"] = ssim(last, real[k])
     item["real"] = real
     if model is not None:
-        imagined = model.imagine(model_frames(window), np.asarray(sample.future_plan[:need], dtype=np.float64))
+        codes: list = []
+        imagined = model.imagine(model_frames(window), np.asarray(sample.future_plan[:need], dtype=np.float64),
+                                 codes_out=codes)
         item["imagined"] = {k: imagined[k - 1] for k in IMAGINE_STEPS}
+        vq = model.vq
+        last_codes = vq.encode(last).cpu()
+        last_round_trip = vq.decode(last_codes)
         for k in IMAGINE_STEPS:
             item[f"psnr_{k}"] = psnr(imagined[k - 1], real[k])
             item[f"ssim_{k}"] = ssim(imagined[k - 1], real[k])
+            real_codes = vq.encode(real[k]).cpu()
+            round_trip = vq.decode(real_codes)
+            item[f"tokenizer_psnr_{k}"] = psnr(round_trip, real[k])
+            item[f"tokenizer_ssim_{k}"] = ssim(round_trip, real[k])
+            item[f"copy_last_codes_psnr_{k}"] = psnr(last_round_trip, real[k])
+            item[f"copy_last_codes_ssim_{k}"] = ssim(last_round_trip, real[k])
+            item[f"code_match_{k}"] = float((codes[k - 1].cpu() == real_codes).float().mean())
+            item[f"copy_last_codes_code_match_{k}"] = float((last_codes == real_codes).float().mean())
     return item
 
 
@@ -399,13 +419,15 @@ def _score_video(source: SampleSource, results: list[dict], cfg: EvalConfig) -> 
     out: dict = {"num_scored": len(scored), "num_skipped": len(results) - len(scored), "video": {}, "reasons": {}}
     for k in IMAGINE_STEPS:
         label = f"{k * 0.5:.1f}s"
-        for prefix, name in (("", "model"), ("copy_last_", "copy_last_frame")):
-            for metric in ("psnr", "ssim"):
+        for prefix, name in VIDEO_REFERENCES:
+            for metric in ("psnr", "ssim", "code_match"):
+                if metric == "code_match" and name in ("copy_last_frame", "tokenizer"):
+                    continue  # pixels, not codes / every code matches by definition
                 values = [r[f"{prefix}{metric}_{k}"] for r in scored if f"{prefix}{metric}_{k}" in r]
                 key = f"{name}_{metric}_{label}"
                 out["video"][key] = float(np.mean(values)) if values else None
                 if not values:
-                    no_model = name == "model" and scored
+                    no_model = name != "copy_last_frame" and scored
                     out["reasons"][key] = "no model (--model none)" if no_model else "no sample has the future frames"
         imagined = [r["imagined"][k] for r in scored if "imagined" in r]
         real = [r["real"][k] for r in scored if "imagined" in r]
@@ -468,9 +490,9 @@ def write_report(metrics: dict, out: Path) -> Path:
                       [[e["index"], e["generated"], e["reference"]] for e in metrics["examples"]])
     else:
         v = metrics["video"]
-        rep.table(["metric", "model", "copy-last-frame"],
-                  [[f"{m} {t}", v.get(f"model_{m}_{t}"), v.get(f"copy_last_frame_{m}_{t}")]
-                   for m in ("psnr", "ssim") for t in ("0.5s", "1.5s")])
+        rep.table(["metric", "model", "copy-last-frame", "copy-last-codes", "tokenizer round trip"],
+                  [[f"{m} {t}", *(v.get(f"{name}_{m}_{t}") for _, name in VIDEO_REFERENCES)]
+                   for m in ("psnr", "ssim", "code_match") for t in ("0.5s", "1.5s")])
         rep.text(f"FID (+0.5 s / +1.5 s): {v.get('model_fid_0.5s')} / {v.get('model_fid_1.5s')} "
                  f"({metrics.get('fid_extractor', 'n/a')})")
         values = {"model": {k: v.get(f"model_{k}") for k in ("psnr_0.5s", "psnr_1.5s")},

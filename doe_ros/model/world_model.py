@@ -348,8 +348,11 @@ class DoeWorldModel:
             self._end(stats)
             return plan.copy()
 
-    def imagine(self, frames: Sequence[Frame], actions: np.ndarray) -> list[np.ndarray]:
+    def imagine(self, frames: Sequence[Frame], actions: np.ndarray,
+                codes_out: list[torch.Tensor] | None = None) -> list[np.ndarray]:
         """Prediction: one imagined frame (config size, uint8 RGB) per waypoint of `actions` (k, 3) cumulative.
+        With `codes_out`, each frame's generated (h, w) code grid is appended to it too (evaluation compares
+        the codes themselves with the real frame's).
 
         The live context is locked only while it is brought to `frames` and forked: the frames are generated
         in the fork, so other calls (a planner on the next camera frame) run meanwhile instead of waiting
@@ -379,6 +382,8 @@ class DoeWorldModel:
             stats.tokens_generated += len(block)
             codes = image_block_codes(block, self.layout, config.size_token_unit)
             images.append(self._decode_image(codes))
+            if codes_out is not None:
+                codes_out.append(codes)
         stats.task_ms = _ms(t0)
         with self._lock:
             self._end(stats)

@@ -99,8 +99,12 @@ def test_video_and_vqa_tasks_through_the_cli(shards, tmp_path, capsys):
     line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     video = json.loads((out / "metrics.json").read_text())["video"]
     assert line["task"] == "video" and (out / "report.md").is_file()
-    for key in ("model_psnr_0.5s", "model_ssim_1.5s", "copy_last_frame_psnr_0.5s", "model_fid_0.5s"):
+    for key in ("model_psnr_0.5s", "model_ssim_1.5s", "copy_last_frame_psnr_0.5s", "model_fid_0.5s",
+                "copy_last_codes_psnr_0.5s", "tokenizer_ssim_1.5s"):
         assert video[key] is not None, key
+    for key in ("model_code_match_0.5s", "copy_last_codes_code_match_1.5s"):
+        assert 0.0 <= video[key] <= 1.0, key
+    assert "copy_last_frame_code_match_0.5s" not in video and "tokenizer_code_match_0.5s" not in video
     out = tmp_path / "vqa"
     assert cli_main(["eval", "vqa", "--data", str(shards), "--model", "random-tiny", "--limit", "3", "--no-meteor",
                      "--out", str(out), "--no-progress"]) == 0

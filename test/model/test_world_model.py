@@ -59,10 +59,12 @@ def test_tasks_return_the_contract_types(model):
     plan = model.plan(frames)
     assert plan.shape == (TINY.horizon, 3) and plan.dtype == np.float64 and np.all(np.isfinite(plan))
     actions = np.array([[4.0, 0.0, 0.0], [8.0, 0.2, 0.05], [12.0, 0.5, 0.1]])
-    images = model.imagine(frames, actions)
-    assert len(images) == 3
-    for img in images:
+    codes: list = []
+    images = model.imagine(frames, actions, codes_out=codes)
+    assert len(images) == 3 and len(codes) == 3
+    for img, grid in zip(images, codes):
         assert img.shape == (TINY.image_height, TINY.image_width, 3) and img.dtype == np.uint8
+        assert tuple(grid.shape) == TINY.grid and np.array_equal(model.vq.decode(grid), img)  # the frame's codes
 
 
 def test_bad_inputs_raise_value_error(model):
