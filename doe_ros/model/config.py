@@ -60,6 +60,10 @@ class SamplingConfig:
     # argmax (Doe-1); both are greedy and deterministic
     plan_value_mean: bool = False
     seed: int = 0
+    # text turns verify drafts taken from the last text of the same turn (the previous frame's description,
+    # the last answer to the same question) several tokens per forward pass: the same distribution
+    # (decode.generate_text_drafted), fewer passes
+    draft_text: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict for config.json."""

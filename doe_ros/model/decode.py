@@ -5,6 +5,8 @@ A grammar says which ids may come next given what it has emitted: an int when th
 every emitted token into the cache, so the cache always holds the whole generated block.
 
 - text: BPE/number ids until SEP (forced after `max_tokens`); image codes and action ids are never allowed.
+  With earlier texts of the same turn as drafts (`generate_text_drafted`), several ids are checked per pass
+  and the text stays exactly plain decoding's.
 - image: `BOI, size(h), size(w), (w codes + NEWLINE) x h, EOI, SEP`; newline and EOI are forced by counting.
   Classifier-free guidance (Lumina-mGPT, reference/doe1_lumina.md 2) runs only on image-code steps: the
   unconditional branch is the tokens from the last BOI onward in a cache of its own, and
@@ -272,7 +274,11 @@ def nucleus_mean_id(scores: torch.Tensor) -> int:
 
 def sample(scores: torch.Tensor, allowed: torch.Tensor, spec: SampleSpec,
            generator: torch.Generator | None) -> int:
-    """Pick one id among `allowed` from (V,) scores: greedy, value mean, or temperature + top-k sampling."""
+    """Pick one id among `allowed` from (V,) scores: greedy, value mean, or temperature + top-k sampling.
+
+    A sampled pick consumes the same amount of the generator's stream for every call on scores of one size,
+    so the n-th pick of a generation is the same draw however the logits were computed
+    (`generate_text_drafted` relies on it)."""
     scores = scores.float().masked_fill(~allowed, float("-inf"))
     if spec.value_mean:
         return nucleus_mean_id(scores)
@@ -373,11 +379,99 @@ def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor | N
 
 
 def generate_text(model, cache, logits, masks: VocabMasks, spec: SampleSpec, max_tokens: int,
-                  generator: torch.Generator | None = None, trace: Trace | None = None
-                  ) -> tuple[list[int], torch.Tensor]:
-    """A text answer up to and including SEP (fed into the cache); returns (ids, next logits)."""
+                  generator: torch.Generator | None = None, trace: Trace | None = None,
+                  drafts: Sequence[Sequence[int]] = ()) -> tuple[list[int], torch.Tensor]:
+    """A text answer up to and including SEP (fed into the cache); returns (ids, next logits).
+
+    With `drafts` (earlier texts' ids, e.g. the last frames' descriptions) the tokens are proposed from them
+    and verified several per forward pass (`generate_text_drafted`): the same distribution, fewer passes.
+    """
+    if drafts:
+        if trace is not None:
+            raise ValueError("generate_text: a trace records one sampled step per pass; pass no drafts")
+        return generate_text_drafted(model, cache, logits, masks, spec, max_tokens, drafts, generator)
     ids, logits = generate(model, cache, logits, TextGrammar(masks, max_tokens), spec, generator, trace=trace)
     return ids, logits
+
+
+DRAFT_TOKENS = 6  # draft ids verified per pass: with the sampled id a 7-token pass, under PREFILL_MIN_TOKENS
+DRAFT_NGRAM = 3   # longest suffix of the output looked up in the reference
+
+
+def lookup_draft(out: Sequence[int], references: Sequence[Sequence[int]], n: int,
+                 ngram: int = DRAFT_NGRAM) -> list[int]:
+    """Prompt-lookup drafting: up to `n` ids that follow, in one of the `references` (texts, newest last),
+    an occurrence of the longest suffix (at most `ngram` ids) of `out`; among several, the one nearest
+    `out`'s own length (texts of one template line up), then the newest text. While `out` is empty: the
+    start of the newest reference. [] when no suffix occurs."""
+    if n <= 0 or not references:
+        return []
+    if not out:
+        return list(references[-1][:n])
+    for g in range(min(ngram, len(out)), 0, -1):
+        tail = list(out[-g:])
+        best: tuple[int, int] | None = None  # (distance from len(out), -reference index) -> smaller wins
+        hit: list[int] = []
+        for r, ref in enumerate(references):
+            ref = list(ref)
+            for i in range(len(ref) - g):  # an occurrence with ids after it
+                if ref[i:i + g] == tail:
+                    key = (abs(i + g - len(out)), -r)
+                    if best is None or key < best:
+                        best, hit = key, ref[i + g:i + g + n]
+        if hit:
+            return hit
+    return []
+
+
+@torch.inference_mode()
+def generate_text_drafted(model, cache, logits, masks: VocabMasks, spec: SampleSpec, max_tokens: int,
+                          references: Sequence[Sequence[int]], generator: torch.Generator | None = None,
+                          draft_tokens: int = DRAFT_TOKENS) -> tuple[list[int], torch.Tensor]:
+    """`generate_text` with drafts looked up in `references` (speculative decoding, a lookup draft).
+
+    Each pass feeds the last picked id and up to `draft_tokens` ids proposed by `lookup_draft`. Its logits
+    give the pick at every position in turn, made exactly as plain decoding makes it (the same `sample`
+    call, the same generator, in position order); a draft id is kept while it equals the pick, and the
+    first pick that differs is the next id. So the text is the one plain decoding gives, token for token,
+    greedy or sampled, whatever the references hold (up to the float rounding of a longer pass); only the
+    number of passes changes. The rejected drafts are truncated from the cache. A pass of 7 ids costs 1.7-2x
+    a single-id pass on a 2-core CPU (streaming the weights dominates both). Returns (ids up to and including
+    SEP, the next-token logits after SEP).
+    """
+    grammar = TextGrammar(masks, max_tokens)
+    window = masks.window(masks.text)
+    allowed = masks.text[window.start:window.stop]
+
+    def pick(row: torch.Tensor) -> int:
+        forced = grammar.allowed()
+        if isinstance(forced, int):  # max_tokens reached: SEP
+            return forced
+        scores = row if row.shape[-1] == len(window) else row[window.start:window.stop]
+        return window.start + sample(scores, allowed, spec, generator)
+
+    out: list[int] = []
+    tok = pick(logits)
+    while True:
+        grammar.advance(tok)
+        out.append(tok)
+        if grammar.done:
+            return out, feed(model, cache, [tok])
+        drafts = lookup_draft(out, references, min(draft_tokens, grammar.max_tokens - grammar.count))
+        x = torch.tensor([[tok, *drafts]], dtype=torch.long, device=model.lm_head.weight.device)
+        rows = model(x, cache)[0]  # rows[j]: logits of the id after chunk token j (every id: returned last)
+        kept = 0
+        for j in range(len(drafts) + 1):
+            tok = pick(rows[j])
+            if j == len(drafts) or tok != drafts[j]:
+                break  # `tok` is the next id, not in the cache yet
+            grammar.advance(tok)
+            out.append(tok)
+            kept += 1
+            if grammar.done:  # SEP came as a kept draft: it is in the cache, rows[kept] follows it
+                cache.truncate(cache.length - (len(drafts) - kept))
+                return out, rows[kept]
+        cache.truncate(cache.length - (len(drafts) - kept))
 
 
 def generate_image(model, cache, logits, masks: VocabMasks, h: int, w: int, unit: int, spec: SampleSpec,

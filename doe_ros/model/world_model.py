@@ -49,6 +49,8 @@ DOE_SECTION = "doe"       # our section of config.json (checkpoint.py keeps `tra
 VQ_DIR = "vq"             # VQGAN.save_pretrained folder inside a checkpoint
 TEXT_DIR = "text"         # TextTokenizer.save folder inside a checkpoint
 HF_TOKENIZER_DIR = "tokenizer"  # Lumina/Doe-1: tokenizer/{text_tokenizer.json, vqgan.yaml, vqgan.ckpt}
+DRAFT_TEXTS = 4   # earlier texts per turn that drafts are looked up in (sampling.draft_text)
+DRAFT_TURNS = 64  # turns remembered (answers: one per question asked), the oldest forgotten first
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -225,6 +227,9 @@ class DoeWorldModel:
         self.last_stats = CallStats()
         self.totals: dict[str, float] = {}
         self._lock = threading.RLock()  # one DriveSession may call from several callback groups
+        # the last DRAFT_TEXTS texts (ids) of each turn ("describe", "action", "answer:" + question), oldest
+        # first: where the next text of the turn looks up its drafts
+        self._last_text: dict[str, list[list[int]]] = {}
 
     # ------------------------------------------------------------------ construction and files
     @classmethod
@@ -324,10 +329,8 @@ class DoeWorldModel:
                 self._description(entry, stats)
                 logits = self._feed_task(self.builder.encode_text(question.strip()) + [self.layout.sep], stats)
                 s = self.config.sampling
-                ids, _ = generate_text(self.transformer, self.stream.cache, logits, self.masks,
-                                       SampleSpec(s.answer_temperature, s.answer_top_k), s.max_text_tokens,
-                                       self._generator(entry, "answer:" + question.strip()))
-                stats.tokens_generated += len(ids)
+                ids = self._generate_text(logits, SampleSpec(s.answer_temperature, s.answer_top_k),
+                                          entry, "answer:" + question.strip(), stats)
             stats.task_ms = _ms(t0)
             self._end(stats)
             return self._text(ids)
@@ -595,11 +598,25 @@ class DoeWorldModel:
             return entry.description_ids
         logits = self._feed_task(prompt, stats)
         s = self.config.sampling
-        ids, _ = generate_text(self.transformer, self.stream.cache, logits, self.masks,
-                               SampleSpec(s.describe_temperature, s.describe_top_k), s.max_text_tokens,
-                               self._generator(entry, "describe"))
-        stats.tokens_generated += len(ids)
+        ids = self._generate_text(logits, SampleSpec(s.describe_temperature, s.describe_top_k), entry, "describe",
+                                  stats)
         entry.description_ids = ids
+        return ids
+
+    def _generate_text(self, logits: torch.Tensor, spec: SampleSpec, entry: FrameEntry, turn: str,
+                       stats: CallStats) -> list[int]:
+        """One text turn at the cache tip (its SEP fed), drafted from the turn's last text when
+        `sampling.draft_text`; `turn` also seeds the generator."""
+        s = self.config.sampling
+        recent = self._last_text.pop(turn, [])
+        self._last_text[turn] = recent  # the newest turn last: the oldest goes first
+        while len(self._last_text) > DRAFT_TURNS:
+            del self._last_text[next(iter(self._last_text))]
+        ids, _ = generate_text(self.transformer, self.stream.cache, logits, self.masks, spec, s.max_text_tokens,
+                               self._generator(entry, turn), drafts=recent if s.draft_text else ())
+        stats.tokens_generated += len(ids)
+        recent.append(ids)
+        del recent[:-DRAFT_TEXTS]
         return ids
 
     def _plan_tip(self, entry: FrameEntry, stats: CallStats, reason: bool = True) -> np.ndarray:
@@ -618,10 +635,8 @@ class DoeWorldModel:
                 else:
                     logits = self._feed_task(prompt, stats)
                     s = self.config.sampling
-                    entry.action_ids, _ = generate_text(
-                        self.transformer, cache, logits, self.masks, SampleSpec(s.answer_temperature, s.answer_top_k),
-                        s.max_text_tokens, self._generator(entry, "action"))
-                    stats.tokens_generated += len(entry.action_ids)
+                    entry.action_ids = self._generate_text(logits, SampleSpec(s.answer_temperature, s.answer_top_k),
+                                                           entry, "action", stats)
             values = self._plan_block(stats)
         if reason or entry.first_wp is None:  # a reasoned plan, when there is one, is the executed motion
             entry.first_wp = values[0].copy()

@@ -95,10 +95,12 @@ class ParamSpec:
 # Sampling parameters per modality -> the model's SamplingConfig field they set. Plans are always greedy.
 # Their defaults come from the checkpoint (declared after the session loads it); they configure the one
 # shared model of the process, so the last value set by any node wins.
-SAMPLING_FIELDS: dict[str, list[tuple[str, str, tuple[float, float], str]]] = {
+SAMPLING_FIELDS: dict[str, list[tuple[str, str, tuple[float, float] | None, str]]] = {
     "text": [
         ("temperature", "describe_temperature", (0.0, 2.0), "sampling temperature of descriptions (0 = greedy)"),
         ("top_k", "describe_top_k", (0, MAX_TOP_K), "top-k of description tokens (0 = whole vocabulary)"),
+        ("draft", "draft_text", None, "decode descriptions and answers several tokens a pass, drafted from the "
+         "last texts of the same turn and checked against the model's own picks (the same text, fewer passes)"),
     ],
     "answer": [
         ("temperature", "answer_temperature", (0.0, 2.0), "sampling temperature of answers (0 = greedy)"),
@@ -118,7 +120,10 @@ def sampling_specs(modalities: Iterable[str], model_defaults: dict[str, Value]) 
     for modality in modalities:
         for name, model_field, value_range, description in SAMPLING_FIELDS[modality]:
             default = model_defaults[model_field]
-            default = int(default) if isinstance(value_range[0], int) else float(default)
+            if value_range is None:  # a switch
+                default = bool(default)
+            else:
+                default = int(default) if isinstance(value_range[0], int) else float(default)
             specs.append(ParamSpec(f"{modality}.{name}", default, description, value_range))
     return specs
 

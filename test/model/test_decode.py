@@ -9,7 +9,8 @@ import torch
 from doe_ros.model.action import ActionTokenizer
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.decode import (GREEDY, ImageGrammar, SampleSpec, TextGrammar, Trace, VocabMasks, decode_plan, feed,
-                                  generate, nucleus_mean_id, generate_image, generate_text, guided_scores, image_block_codes)
+                                  generate, generate_image, generate_text, guided_scores, image_block_codes, lookup_draft,
+                                  nucleus_mean_id)
 from doe_ros.model.transformer import DoeTransformer
 
 CFG = DoeConfig.tiny()
@@ -148,6 +149,37 @@ def test_text_stops_at_sep_and_has_no_image_or_action_ids(model, masks):
     cache, logits, _ = _context(model, 0)
     ids, _ = generate_text(model, cache, logits, masks, GREEDY, 3)
     assert len(ids) <= 4 and ids[-1] == LAY.sep  # SEP forced after max_tokens
+
+
+def test_lookup_draft_continues_the_matching_reference():
+    refs = [[1, 2, 3, 4, 5, 9], [1, 2, 7, 8, 2, 3, 6]]
+    assert lookup_draft([], refs, 3) == [1, 2, 7]              # nothing yet: the newest text's start
+    assert lookup_draft([1, 2], refs, 2) == [7, 8]             # both match at 2: the newest text wins
+    assert lookup_draft([9, 2, 3], refs, 2) == [4, 5]          # [2, 3] at 1-2 lies nearer position 3 than 4-5
+    assert lookup_draft([8, 7, 2, 3, 4], refs, 5) == [5, 9]    # the longest suffix ([2, 3, 4]) first; ends at 9
+    assert lookup_draft([0, 6], refs, 4) == []                 # 6 ends its text: nothing follows
+    assert lookup_draft([0, 42], refs, 4) == [] and lookup_draft([1], [], 4) == [] and lookup_draft([1], refs, 0) == []
+
+
+@pytest.mark.parametrize("spec", [GREEDY, SampleSpec(1.0, 0), SampleSpec(0.5, 5)])
+def test_drafted_text_is_plain_decodings_text(model, masks, spec):
+    """Drafts change the number of passes only: the same ids, cache and next logits as plain decoding, for any
+    references (its own text, so every draft is kept; random ids; a text sharing only a stretch)."""
+    for seed in range(3):
+        cache, logits, _ = _context(model, seed)
+        plain, plain_next = generate_text(model, cache, logits, masks, spec, 24, torch.Generator().manual_seed(seed))
+        plain_length, plain_cache = cache.length, [k[:, :, :cache.length].clone() for k in cache.keys]
+        rng = np.random.default_rng(seed)
+        noise = rng.integers(LAY.text_start, LAY.text_start + 200, 30).tolist()
+        for refs in ([plain], [noise], [noise[:5] + plain[3:9] + noise[5:]], [noise, plain]):
+            cache, logits, _ = _context(model, seed)
+            ids, nxt = generate_text(model, cache, logits, masks, spec, 24, torch.Generator().manual_seed(seed),
+                                     drafts=refs)
+            assert ids == plain
+            assert cache.length == plain_length and cache.position == plain_length
+            for k, want in zip(cache.keys, plain_cache):
+                torch.testing.assert_close(k[:, :, :cache.length], want, atol=1e-4, rtol=1e-4)
+            torch.testing.assert_close(nxt, plain_next, atol=1e-3, rtol=1e-3)
 
 
 def test_seeded_sampling_is_reproducible(model, masks):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -65,6 +66,33 @@ def test_tasks_return_the_contract_types(model):
     for img, grid in zip(images, codes):
         assert img.shape == (TINY.image_height, TINY.image_width, 3) and img.dtype == np.uint8
         assert tuple(grid.shape) == TINY.grid and np.array_equal(model.vq.decode(grid), img)  # the frame's codes
+
+
+def test_drafted_text_turns_give_the_texts_of_plain_decoding():
+    """sampling.draft_text only changes how many passes a text takes: a stream of frames gets the same sampled
+    descriptions, answers and reasoned plans with and without it; the turns remembered stay bounded."""
+    from doe_ros.model.world_model import DRAFT_TEXTS, DRAFT_TURNS
+
+    def run(draft: bool, questions: list[str]):
+        m = DoeWorldModel.random_init(TINY, seed=0)
+        m.config = m.config.with_changes(sampling=replace(m.config.sampling, draft_text=draft, max_text_tokens=24))
+        frames, out = make_frames(6, seed=3, sizes=((32, 64),)), []
+        for i in range(2, 7):
+            window = frames[max(0, i - 3):i]
+            out += [m.describe(window), m.answer(window, questions[i % len(questions)]), m.plan(window).round(6)]
+        return out, m
+
+    questions = ["Is it safe to change lanes?", "What is ahead?"]
+    plain, _ = run(False, questions)
+    drafted, m = run(True, questions)
+    assert len(plain) == len(drafted)
+    for a, b in zip(plain, drafted):
+        assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b
+    assert set(m._last_text) == {"describe", "action", *("answer:" + q for q in questions)}
+    assert all(len(texts) <= DRAFT_TEXTS for texts in m._last_text.values())
+    for i in range(DRAFT_TURNS + 3):  # a question topic asking ever new questions
+        m.answer(make_frames(1, sizes=((32, 64),)), f"question {i}?")
+    assert len(m._last_text) == DRAFT_TURNS and "answer:question 0?" not in m._last_text
 
 
 def test_bad_inputs_raise_value_error(model):

@@ -56,6 +56,7 @@ def test_descriptors_have_ranges_and_read_only_flags(ros, model_dir, loaded):
     assert "frame" in d["base_frame_id"].description
     # sampling defaults come from the checkpoint
     assert node.get_parameter("text.temperature").value == pytest.approx(DoeConfig.tiny().sampling.describe_temperature)
+    assert node.get_parameter("text.draft").value is True
 
 
 @pytest.mark.parametrize(
@@ -67,6 +68,7 @@ def test_descriptors_have_ranges_and_read_only_flags(ros, model_dir, loaded):
         ("text.temperature", 1, "Wrong parameter type"),  # an int for a double
         ("text.temperature", 2.5, "out of range"),
         ("text.top_k", -1, "out of range"),
+        ("text.draft", 1, "Wrong parameter type"),
         ("base_frame_id", "/base link", "invalid frame id"),
         ("base_frame_id", "", "invalid frame id"),
         ("model_path", "/elsewhere", "read-only"),
