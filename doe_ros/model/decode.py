@@ -305,6 +305,17 @@ def feed(model: "DoeTransformer", cache: "KVCache", ids: list[int], vocab: range
     return model(x, cache, last_only=True, vocab=vocab)[0, -1]
 
 
+@torch.inference_mode()
+def feed_rows(model: "DoeTransformer", caches: Sequence["KVCache"], ids: list[int],
+              vocab: range | None = None) -> torch.Tensor:
+    """`feed` of the same `ids` into each cache in one pass (DoeTransformer.forward_rows); returns the last
+    position's logits per cache (len(caches), V or len(vocab))."""
+    if not ids:
+        raise ValueError("feed_rows: no ids")
+    x = torch.tensor([ids] * len(caches), dtype=torch.long, device=model.lm_head.weight.device)
+    return model.forward_rows(x, caches, last_only=True, vocab=vocab)[:, -1]
+
+
 @dataclass
 class Trace:
     """Per sampled step: the grammar kind, the id window scored and the final scores of its ids (after
@@ -324,7 +335,7 @@ class Trace:
 def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor | None, grammar: Grammar,
              spec: SampleSpec = GREEDY, generator: torch.Generator | None = None, cfg_scale: float = 1.0,
              feed_last: bool = True, trace: Trace | None = None,
-             prefix: Sequence[int] = ()) -> tuple[list[int], torch.Tensor | None]:
+             prefix: Sequence[int] = (), pair_cfg: bool = True) -> tuple[list[int], torch.Tensor | None]:
     """Sample tokens under `grammar` from `logits` (the next-token logits of the cache's last position).
 
     With a `prefix` (a prompt not yet in the cache) `logits` is unused and may be None: the prefix is fed
@@ -333,7 +344,9 @@ def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor | N
     (BOI and sizes, newlines, EOI, SEP, BOA) need no logits of their own, so they go in one forward pass
     with whatever precedes them and the next sampled token's logits come from that pass. Returns (tokens,
     the next-token logits after the last fed token, or None when it was not fed). `cfg_scale != 1` runs
-    the unconditional image branch for the image codes (from the last BOI, in its own cache).
+    the unconditional image branch for the image codes (from the last BOI, in its own cache); with `pair_cfg`
+    both branches take each new token in one pass (`feed_rows`), else one pass each (the same scores up to
+    float rounding).
     """
     out: list[int] = []
     pending = list(prefix)  # emitted (or prompt) tokens not yet in the cache
@@ -348,19 +361,22 @@ def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor | N
         else:
             # only the logits of the allowed ids' window are computed (the caller's come whole: cut)
             window = masks.window(allowed) if masks is not None else range(allowed.numel())
-            if pending:
+            guided = use_cfg and grammar.guided
+            if pending and guided and ucache is not None and pair_cfg:
+                # both branches take the same new ids: one pass with a row per branch
+                logits, ulogits = feed_rows(model, (cache, ucache), pending, window)
+            elif pending:
                 logits = feed(model, cache, pending, window)
+                if guided and ucache is not None:
+                    ulogits = feed(model, ucache, pending, window)
             elif logits.shape[-1] != len(window):
                 logits = logits[window.start : window.stop]
-            if use_cfg and grammar.guided:
-                if ucache is None:
-                    # BOI + size tokens are in: start the unconditional branch from them, in its own cache
-                    # sized for the whole block (rows of w codes + newline, EOI), so it never grows mid-image
-                    body = grammar.h * (grammar.w + 1) + 1
-                    ucache = model.new_cache(max_tokens=len(grammar.since_boi) + body, dtype=cache.dtype)
-                    ulogits = feed(model, ucache, grammar.since_boi, window)
-                elif pending:
-                    ulogits = feed(model, ucache, pending, window)
+            if guided and ucache is None:
+                # BOI + size tokens are in: start the unconditional branch from them, in its own cache sized
+                # for the whole block (rows of w codes + newline, EOI), so it never grows mid-image
+                body = grammar.h * (grammar.w + 1) + 1
+                ucache = model.new_cache(max_tokens=len(grammar.since_boi) + body, dtype=cache.dtype)
+                ulogits = feed(model, ucache, grammar.since_boi, window)
             pending = []
             scores = logits
             if ulogits is not None and grammar.guided:

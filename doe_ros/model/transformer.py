@@ -9,7 +9,7 @@ Doe-1 checkpoints load by name (see checkpoint.py).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -207,6 +207,15 @@ def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.T
     return rope_signed(x, cos, signed_sin(sin))
 
 
+def _chunk_mask(start: int, length: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor | None:
+    """The additive mask (0 / -inf) of `length` new tokens after `start` cached ones: query i sees keys up to
+    start + i (SDPA's CPU kernel takes an additive mask as is; a boolean one it converts per layer). None for
+    one token (it sees every key); with no cached tokens it is the plain causal mask."""
+    if length == 1:
+        return None
+    return torch.full((length, start + length), float("-inf"), dtype=dtype, device=device).triu_(start + 1)
+
+
 class ForwardContext(NamedTuple):
     """What every layer of one forward call shares: RoPE rows, the cache and the attention mask."""
 
@@ -217,6 +226,8 @@ class ForwardContext(NamedTuple):
     mask: torch.Tensor | None  # additive (T, start + T) for a chunk after cached tokens, else None
     causal: bool
     lowp: torch.dtype | str | None  # the fused linears' weight form in this pass (Fused.weights), None = as stored
+    # forward_rows: batch row b attends in its own cache, (cache, its first new slot, its mask) per row
+    rows: tuple[tuple[KVCache, int, torch.Tensor | None], ...] | None = None
 
 
 class Fused:
@@ -432,17 +443,27 @@ class Attention(nn.Module):
             q = rope_signed(self.q_norm(q.view(B, T, H, D)), ctx.cos, ctx.sin_signed)
             k = rope_signed(self.k_norm(k.view(B, T, KV, D)), ctx.cos, ctx.sin_signed)
         k, v = k.transpose(1, 2), v.view(B, T, KV, D).transpose(1, 2)
-        cache = ctx.cache
-        if cache is not None:
-            if k.dtype != cache.dtype:
-                k, v = k.to(cache.dtype), v.to(cache.dtype)
-            k, v = cache.write(layer, ctx.start, k, v)
-            if k.dtype != q.dtype:
-                k, v = k.to(q.dtype), v.to(q.dtype)
-        y = F.scaled_dot_product_attention(
-            q.transpose(1, 2), k, v, attn_mask=ctx.mask, is_causal=ctx.causal, enable_gqa=KV != H
-        ).transpose(1, 2).reshape(B, T, H * D)
+        if ctx.rows is not None:  # one cache per batch row: the linears ran on all rows at once
+            y = torch.cat([_cached_attention(q[b:b + 1], k[b:b + 1], v[b:b + 1], cache, layer, start, mask, False)
+                           for b, (cache, start, mask) in enumerate(ctx.rows)])
+        else:
+            y = _cached_attention(q, k, v, ctx.cache, layer, ctx.start, ctx.mask, ctx.causal)
+        y = y.transpose(1, 2).reshape(B, T, H * D)
         return self.o_proj(y) if fused is None else linear(y, out_weight, out_bias)
+
+
+def _cached_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, cache: KVCache | None, layer: int,
+                      start: int, mask: torch.Tensor | None, causal: bool) -> torch.Tensor:
+    """q (B, T, heads, D), new k/v (B, kv_heads, T, D): written into `cache` at `start` (when given), then
+    attention over everything it holds; returns (B, heads, T, D)."""
+    if cache is not None:
+        if k.dtype != cache.dtype:
+            k, v = k.to(cache.dtype), v.to(cache.dtype)
+        k, v = cache.write(layer, start, k, v)
+        if k.dtype != q.dtype:
+            k, v = k.to(q.dtype), v.to(q.dtype)
+    return F.scaled_dot_product_attention(q.transpose(1, 2), k, v, attn_mask=mask, is_causal=causal,
+                                          enable_gqa=k.shape[1] != q.shape[2])
 
 
 class MLP(nn.Module):
@@ -554,19 +575,47 @@ class DoeTransformer(nn.Module):
         if positions is not None:
             positions = positions.to(x.device)
         cos, sin_signed = self.rotary(first, T, positions, x.device)
-        mask = None
-        if start > 0 and T > 1:  # a chunk after cached tokens: query i sees keys up to start + i
-            # additive (0 / -inf), which SDPA's CPU kernel takes as is (a boolean mask it converts per layer)
-            mask = torch.full((T, start + T), float("-inf"), dtype=x.dtype, device=x.device).triu_(start + 1)
+        mask = _chunk_mask(start, T, x.dtype, x.device) if start > 0 else None
         # rows (.., T, 1, D) broadcast over the heads of (B, T, heads, D); one query after the cache sees
         # every key, and with no earlier tokens a chunk is plain causal
         cos, sin_signed = cos.to(x.dtype).unsqueeze(-2), sin_signed.to(x.dtype).unsqueeze(-2)
-        lowp = self.prefill_dtype if T >= PREFILL_MIN_TOKENS else self.decode_weights
-        ctx = ForwardContext(cos, sin_signed, cache, start, mask, start == 0 and T > 1, lowp)
+        ctx = ForwardContext(cos, sin_signed, cache, start, mask, start == 0 and T > 1, self._weight_form(T))
         for i, layer in enumerate(self.model.layers):
             x = layer(x, ctx, i)
         if cache is not None:
             cache.advance(T, None if positions is None else int(positions.max()) + 1)
+        return self._logits(x, ctx.lowp, last_only, vocab)
+
+    def forward_rows(self, input_ids: torch.Tensor, caches: Sequence[KVCache], last_only: bool = False,
+                     vocab: range | None = None) -> torch.Tensor:
+        """`forward` of B rows (B, T) where row b continues `caches[b]` (batch 1 each, any lengths): the
+        linear layers and the output layer run once for all rows, which costs about what one row costs in
+        a decoding step (their weights stream from memory once); attention runs per row in its cache.
+        Classifier-free guidance feeds each image token to the conditional and the unconditional branch so.
+        Row b equals `forward(input_ids[b:b+1], caches[b])` up to float rounding."""
+        B, T = input_ids.shape
+        if B != len(caches) or any(c.batch != 1 for c in caches):
+            raise ValueError(f"forward_rows: {B} rows need {B} caches of batch 1")
+        x = self.model.embed_tokens(input_ids)
+        starts = [c.reserve(T) for c in caches]
+        positions = torch.stack([torch.arange(c.position, c.position + T) for c in caches]).to(x.device)
+        cos, sin_signed = self.rotary(0, T, positions, x.device)
+        cos, sin_signed = cos.to(x.dtype).unsqueeze(-2), sin_signed.to(x.dtype).unsqueeze(-2)
+        rows = tuple((c, s, _chunk_mask(s, T, x.dtype, x.device)) for c, s in zip(caches, starts))
+        ctx = ForwardContext(cos, sin_signed, None, 0, None, False, self._weight_form(T), rows)
+        for i, layer in enumerate(self.model.layers):
+            x = layer(x, ctx, i)
+        for c in caches:
+            c.advance(T)
+        return self._logits(x, ctx.lowp, last_only, vocab)
+
+    def _weight_form(self, tokens: int) -> torch.dtype | str | None:
+        """The linears' weight form of a pass of `tokens` tokens per row (set_prefill_dtype / set_decode_weights)."""
+        return self.prefill_dtype if tokens >= PREFILL_MIN_TOKENS else self.decode_weights
+
+    def _logits(self, x: torch.Tensor, lowp: torch.dtype | str | None, last_only: bool,
+                vocab: range | None) -> torch.Tensor:
+        """The final norm and the output layer over the last hidden states (all positions or the last)."""
         if last_only:
             x = x[:, -1:]
         x = self.model.norm(x)

@@ -151,6 +151,20 @@ def test_text_stops_at_sep_and_has_no_image_or_action_ids(model, masks):
     assert len(ids) <= 4 and ids[-1] == LAY.sep  # SEP forced after max_tokens
 
 
+@pytest.mark.parametrize("spec", [GREEDY, SampleSpec(1.0, 8)])
+def test_guided_branches_in_one_pass_give_the_same_image(model, masks, spec):
+    """pair_cfg feeds each token to both CFG branches as rows of one pass: the same block as a pass each."""
+    for seed in range(2):
+        blocks = []
+        for pair in (False, True):
+            cache, logits, _ = _context(model, seed)
+            block, nxt = generate(model, cache, logits, ImageGrammar(masks, H, W, 1), spec,
+                                  torch.Generator().manual_seed(seed), cfg_scale=3.0, pair_cfg=pair)
+            blocks.append((block, cache.length, nxt))
+        assert blocks[0][0] == blocks[1][0] and blocks[0][1] == blocks[1][1]
+        torch.testing.assert_close(blocks[0][2], blocks[1][2], atol=1e-4, rtol=1e-4)
+
+
 def test_lookup_draft_continues_the_matching_reference():
     refs = [[1, 2, 3, 4, 5, 9], [1, 2, 7, 8, 2, 3, 6]]
     assert lookup_draft([], refs, 3) == [1, 2, 7]              # nothing yet: the newest text's start

@@ -119,6 +119,38 @@ def test_prefill_plus_steps_equals_full_forward(overrides):
     torch.testing.assert_close(steps, full[:, 19:], atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("fused", [False, True])
+@pytest.mark.parametrize("overrides", [{}, {"num_key_value_heads": 2, "qk_norm_shape": "heads"}])
+def test_forward_rows_equals_each_row_in_its_own_cache(overrides, fused):
+    """Rows of one pass in caches of different lengths (CFG's two branches) give what separate passes give:
+    logits, cached keys and values, and the caches' lengths and positions; chunks of 1 and 3 tokens."""
+    model = make_model(TransformerConfig(**{**TINY.to_dict(), **overrides}))
+    if fused:
+        model.set_decode_layout()
+
+    def caches():
+        long, short = model.new_cache(max_tokens=8), model.new_cache(max_tokens=8)
+        model(ids(1, 11, seed=3), long)
+        model(ids(1, 2, seed=4), short)
+        return long, short
+
+    with torch.no_grad():
+        sep = caches()
+        joint = caches()
+        for n, seed in ((1, 5), (3, 6), (1, 7)):
+            x = ids(1, n, seed=seed)
+            want = torch.cat([model(x, c) for c in sep])
+            got = model.forward_rows(x.repeat(2, 1), joint)
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+        for a, b in zip(sep, joint):
+            assert (a.length, a.position) == (b.length, b.position)
+            for layer in range(TINY.num_hidden_layers):
+                torch.testing.assert_close(b.keys[layer][:, :, :b.length], a.keys[layer][:, :, :a.length])
+                torch.testing.assert_close(b.values[layer][:, :, :b.length], a.values[layer][:, :, :a.length])
+        with pytest.raises(ValueError, match="2 rows need 2 caches"):
+            model.forward_rows(ids(2, 1), joint[:1])
+
+
 def test_chunk_with_cache_returns_all_positions():
     model = make_model()
     x = ids(1, 20)
