@@ -400,7 +400,7 @@ def generate_text(model, cache, logits, masks: VocabMasks, spec: SampleSpec, max
     """A text answer up to and including SEP (fed into the cache); returns (ids, next logits).
 
     With `drafts` (earlier texts' ids, e.g. the last frames' descriptions) the tokens are proposed from them
-    and verified several per forward pass (`generate_text_drafted`): the same distribution, fewer passes.
+    and checked several per forward pass (`generate_text_drafted`): the same text, fewer passes.
     """
     if drafts:
         if trace is not None:
@@ -411,7 +411,7 @@ def generate_text(model, cache, logits, masks: VocabMasks, spec: SampleSpec, max
 
 
 DRAFT_TOKENS = 6  # draft ids verified per pass: with the sampled id a 7-token pass, under PREFILL_MIN_TOKENS
-DRAFT_NGRAM = 3   # longest suffix of the output looked up in the reference
+DRAFT_NGRAM = 3   # longest suffix of the output looked up in the references
 
 
 def lookup_draft(out: Sequence[int], references: Sequence[Sequence[int]], n: int,
