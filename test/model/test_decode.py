@@ -175,20 +175,22 @@ def test_lookup_draft_continues_the_matching_reference():
     assert lookup_draft([0, 42], refs, 4) == [] and lookup_draft([1], [], 4) == [] and lookup_draft([1], refs, 0) == []
 
 
-@pytest.mark.parametrize("spec", [GREEDY, SampleSpec(1.0, 0), SampleSpec(0.5, 5)])
-def test_drafted_text_is_plain_decodings_text(model, masks, spec):
+@pytest.mark.parametrize("spec, max_tokens", [(GREEDY, 24), (SampleSpec(1.0, 0), 24), (SampleSpec(0.5, 5), 24),
+                                              (SampleSpec(0.5, 5), 3)])
+def test_drafted_text_is_plain_decodings_text(model, masks, spec, max_tokens):
     """Drafts change the number of passes only: the same ids, cache and next logits as plain decoding, for any
     references (its own text, so every draft is kept; random ids; a text sharing only a stretch)."""
     for seed in range(3):
         cache, logits, _ = _context(model, seed)
-        plain, plain_next = generate_text(model, cache, logits, masks, spec, 24, torch.Generator().manual_seed(seed))
+        plain, plain_next = generate_text(model, cache, logits, masks, spec, max_tokens,
+                                          torch.Generator().manual_seed(seed))
         plain_length, plain_cache = cache.length, [k[:, :, :cache.length].clone() for k in cache.keys]
         rng = np.random.default_rng(seed)
         noise = rng.integers(LAY.text_start, LAY.text_start + 200, 30).tolist()
         for refs in ([plain], [noise], [noise[:5] + plain[3:9] + noise[5:]], [noise, plain]):
             cache, logits, _ = _context(model, seed)
-            ids, nxt = generate_text(model, cache, logits, masks, spec, 24, torch.Generator().manual_seed(seed),
-                                     drafts=refs)
+            ids, nxt = generate_text(model, cache, logits, masks, spec, max_tokens,
+                                     torch.Generator().manual_seed(seed), drafts=refs)
             assert ids == plain
             assert cache.length == plain_length and cache.position == plain_length
             for k, want in zip(cache.keys, plain_cache):
