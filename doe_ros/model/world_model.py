@@ -605,8 +605,8 @@ class DoeWorldModel:
 
     def _generate_text(self, logits: torch.Tensor, spec: SampleSpec, entry: FrameEntry, turn: str,
                        stats: CallStats) -> list[int]:
-        """One text turn at the cache tip (its SEP fed), drafted from the turn's last text when
-        `sampling.draft_text`; `turn` also seeds the generator."""
+        """One text turn at the cache tip (its SEP fed), drafted from the turn's last DRAFT_TEXTS texts when
+        `sampling.draft_text` (the same text either way); `turn` also seeds the generator."""
         s = self.config.sampling
         recent = self._last_text.pop(turn, [])
         self._last_text[turn] = recent  # the newest turn last: the oldest goes first
