@@ -129,7 +129,7 @@ def bag_frames(bag: Path) -> list[np.ndarray]:
 
 NODE_NAMES = ("perception", "planner", "predictor")
 CALL_KEYS = ("vq_ms", "context_ms", "task_ms", "total_ms", "caller_cpu_ms", "tokens_encoded", "tokens_reused",
-             "tokens_prompt", "tokens_generated", "frames_encoded", "frames_restored")
+             "tokens_prompt", "tokens_generated", "passes", "frames_encoded", "frames_restored")
 
 
 def model_alone(model, frames: list[np.ndarray], task: str, plan_reasoning: bool, history: int, horizon: int,

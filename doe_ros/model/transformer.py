@@ -9,6 +9,7 @@ Doe-1 checkpoints load by name (see checkpoint.py).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+import threading
 from typing import NamedTuple, Sequence
 
 import torch
@@ -205,6 +206,19 @@ def rope_signed(x: torch.Tensor, cos: torch.Tensor, sin_signed: torch.Tensor) ->
 def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
     """x: (..., T, head_dim) rotated by RoPE; cos/sin as HF builds them, broadcast as (T, D) or (B, 1, T, D)."""
     return rope_signed(x, cos, signed_sin(sin))
+
+
+_PASSES = threading.local()  # forward passes run in each thread (any DoeTransformer), for per-call stats
+
+
+def passes_in_this_thread() -> int:
+    """How many forward passes (`forward` / `forward_rows`) this thread has run: the difference over a call is
+    that call's passes (a thread runs one call at a time; other threads' calls are not counted in it)."""
+    return getattr(_PASSES, "n", 0)
+
+
+def _count_pass() -> None:
+    _PASSES.n = getattr(_PASSES, "n", 0) + 1
 
 
 def _chunk_mask(start: int, length: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor | None:
@@ -564,6 +578,7 @@ class DoeTransformer(nn.Module):
         With a cache, positions continue from `cache.position` and the new K/V are appended. `positions`
         (T,) or (B, T) overrides the absolute RoPE positions; the cache then continues after the last one.
         """
+        _count_pass()
         x = self.model.embed_tokens(input_ids) if inputs_embeds is None else inputs_embeds
         B, T, _ = x.shape
         start = 0
@@ -596,6 +611,7 @@ class DoeTransformer(nn.Module):
         B, T = input_ids.shape
         if B != len(caches) or any(c.batch != 1 for c in caches):
             raise ValueError(f"forward_rows: {B} rows need {B} caches of batch 1")
+        _count_pass()
         x = self.model.embed_tokens(input_ids)
         starts = [c.reserve(T) for c in caches]
         positions = torch.stack([torch.arange(c.position, c.position + T) for c in caches]).to(x.device)

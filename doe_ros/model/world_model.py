@@ -41,7 +41,7 @@ from doe_ros.model.pose import poses_to_steps
 from doe_ros.model.sequence import SequenceBuilder
 from doe_ros.model.text import TextTokenizer
 from doe_ros.model.transformer import (DoeTransformer, apply_rope, auto_decode_weights, auto_prefill_dtype,
-                                       decode_weights_from_name, prefill_dtype_from_name)
+                                       decode_weights_from_name, passes_in_this_thread, prefill_dtype_from_name)
 from doe_ros.model.vocab import chameleon_layout
 from doe_ros.model.vq import VQGAN
 
@@ -151,6 +151,7 @@ class CallStats:
     tokens_trimmed: int = 0   # dropped from the front (frames older than history_frames)
     tokens_prompt: int = 0    # task suffix fed after the tip (prompts, cached answers)
     tokens_generated: int = 0
+    passes: int = 0           # forward passes of the call (with text drafting, fewer than tokens generated)
     description_cached: bool = False
     rebuilt: bool = False
     vq_ms: float = 0.0
@@ -410,12 +411,14 @@ class DoeWorldModel:
         stats = CallStats(task=task)
         stats._t0 = time.perf_counter()  # type: ignore[attr-defined]
         stats._cpu0 = time.thread_time()  # type: ignore[attr-defined]
+        stats._passes0 = passes_in_this_thread()  # type: ignore[attr-defined]
         return stats
 
     def _end(self, stats: CallStats) -> None:
         stats.total_ms = _ms(stats._t0)  # type: ignore[attr-defined]
         stats.caller_cpu_ms = (time.thread_time() - stats._cpu0) * 1000.0  # type: ignore[attr-defined]
-        del stats._t0, stats._cpu0  # type: ignore[attr-defined]
+        stats.passes = passes_in_this_thread() - stats._passes0  # type: ignore[attr-defined]
+        del stats._t0, stats._cpu0, stats._passes0  # type: ignore[attr-defined]
         self.last_stats = stats
         for k, v in stats.to_dict().items():
             if isinstance(v, (int, float)) and not isinstance(v, bool):

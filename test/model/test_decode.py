@@ -8,10 +8,10 @@ import torch
 
 from doe_ros.model.action import ActionTokenizer
 from doe_ros.model.config import DoeConfig
-from doe_ros.model.decode import (GREEDY, ImageGrammar, SampleSpec, TextGrammar, Trace, VocabMasks, decode_plan, feed,
+from doe_ros.model.decode import (DRAFT_TOKENS, GREEDY, ImageGrammar, SampleSpec, TextGrammar, Trace, VocabMasks, decode_plan, feed,
                                   generate, generate_image, generate_text, guided_scores, image_block_codes, lookup_draft,
                                   nucleus_mean_id)
-from doe_ros.model.transformer import DoeTransformer
+from doe_ros.model.transformer import DoeTransformer, passes_in_this_thread
 
 CFG = DoeConfig.tiny()
 LAY = CFG.layout
@@ -182,16 +182,21 @@ def test_drafted_text_is_plain_decodings_text(model, masks, spec, max_tokens):
     references (its own text, so every draft is kept; random ids; a text sharing only a stretch)."""
     for seed in range(3):
         cache, logits, _ = _context(model, seed)
+        passes = passes_in_this_thread()
         plain, plain_next = generate_text(model, cache, logits, masks, spec, max_tokens,
                                           torch.Generator().manual_seed(seed))
+        plain_passes = passes_in_this_thread() - passes
         plain_length, plain_cache = cache.length, [k[:, :, :cache.length].clone() for k in cache.keys]
         rng = np.random.default_rng(seed)
         noise = rng.integers(LAY.text_start, LAY.text_start + 200, 30).tolist()
         for refs in ([plain], [noise], [noise[:5] + plain[3:9] + noise[5:]], [noise, plain]):
             cache, logits, _ = _context(model, seed)
+            passes = passes_in_this_thread()
             ids, nxt = generate_text(model, cache, logits, masks, spec, max_tokens,
                                      torch.Generator().manual_seed(seed), drafts=refs)
             assert ids == plain
+            if refs == [plain]:  # every draft kept: DRAFT_TOKENS + 1 ids a pass (plain: one), SEP perhaps alone
+                assert passes_in_this_thread() - passes <= -(-plain_passes // (DRAFT_TOKENS + 1)) + 1
             assert cache.length == plain_length and cache.position == plain_length
             for k, want in zip(cache.keys, plain_cache):
                 torch.testing.assert_close(k[:, :, :cache.length], want, atol=1e-4, rtol=1e-4)

@@ -86,6 +86,9 @@ def test_drafted_text_turns_give_the_texts_of_plain_decoding():
     plain, _ = run(False, questions)
     drafted, m = run(True, questions)
     assert len(plain) == len(drafted)
+    m.describe(make_frames(1, seed=9, sizes=((32, 64),)))  # a new frame: prefill + drafted description
+    s = m.last_stats
+    assert 1 <= s.passes and s.passes <= s.tokens_generated + 2  # BOS + prefill, then at most one a token
     for a, b in zip(plain, drafted):
         assert np.array_equal(a, b) if isinstance(a, np.ndarray) else a == b
     assert set(m._last_text) == {"describe", "action", *("answer:" + q for q in questions)}
