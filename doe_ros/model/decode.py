@@ -424,12 +424,12 @@ def lookup_draft(out: Sequence[int], references: Sequence[Sequence[int]], n: int
         return []
     if not out:
         return list(references[-1][:n])
+    refs = [list(ref) for ref in references]  # list slices compare with the list `tail`
     for g in range(min(ngram, len(out)), 0, -1):
         tail = list(out[-g:])
         best: tuple[int, int] | None = None  # (distance from len(out), -reference index) -> smaller wins
         hit: list[int] = []
-        for r, ref in enumerate(references):
-            ref = list(ref)
+        for r, ref in enumerate(refs):
             for i in range(len(ref) - g):  # an occurrence with ids after it
                 if ref[i:i + g] == tail:
                     key = (abs(i + g - len(out)), -r)
