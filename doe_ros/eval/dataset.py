@@ -36,9 +36,12 @@ from doe_ros.errors import UserError
 
 TASKS = ("planning", "vqa", "video")
 IMAGINE_STEPS = (1, 3)          # imagined frames compared: +0.5 s and +1.5 s
-# (per-sample key prefix, name in metrics.json) of the imagined frames and the references beside them
-VIDEO_REFERENCES = (("", "model"), ("copy_last_", "copy_last_frame"), ("copy_last_codes_", "copy_last_codes"),
-                    ("tokenizer_", "tokenizer"))
+# (per-sample key prefix, name in metrics.json, metrics) of the imagined frames and the references beside
+# them; code_match only where codes are predicted (the tokenizer round trip matches every code by definition)
+VIDEO_METRICS = ("psnr", "ssim", "code_match")
+VIDEO_REFERENCES = (("", "model", VIDEO_METRICS), ("copy_last_", "copy_last_frame", ("psnr", "ssim")),
+                    ("copy_last_codes_", "copy_last_codes", VIDEO_METRICS),
+                    ("tokenizer_", "tokenizer", ("psnr", "ssim")))
 DESCRIPTION_FACTS = ("lane_index", "lane_count", "lead_present", "lead_distance", "lead_rel_speed")
 ACTION_FACTS = ("action",)      # stated by the action-in-words turn that follows the description
 CHUNKS_PER_WORKER = 4           # work items per worker: a balanced pool without losing context reuse
@@ -419,10 +422,8 @@ def _score_video(source: SampleSource, results: list[dict], cfg: EvalConfig) -> 
     out: dict = {"num_scored": len(scored), "num_skipped": len(results) - len(scored), "video": {}, "reasons": {}}
     for k in IMAGINE_STEPS:
         label = f"{k * 0.5:.1f}s"
-        for prefix, name in VIDEO_REFERENCES:
-            for metric in ("psnr", "ssim", "code_match"):
-                if metric == "code_match" and name in ("copy_last_frame", "tokenizer"):
-                    continue  # pixels, not codes / every code matches by definition
+        for prefix, name, metrics in VIDEO_REFERENCES:
+            for metric in metrics:
                 values = [r[f"{prefix}{metric}_{k}"] for r in scored if f"{prefix}{metric}_{k}" in r]
                 key = f"{name}_{metric}_{label}"
                 out["video"][key] = float(np.mean(values)) if values else None
@@ -491,8 +492,8 @@ def write_report(metrics: dict, out: Path) -> Path:
     else:
         v = metrics["video"]
         rep.table(["metric", "model", "copy-last-frame", "copy-last-codes", "tokenizer round trip"],
-                  [[f"{m} {t}", *(v.get(f"{name}_{m}_{t}") for _, name in VIDEO_REFERENCES)]
-                   for m in ("psnr", "ssim", "code_match") for t in ("0.5s", "1.5s")])
+                  [[f"{m} {t}", *(v.get(f"{name}_{m}_{t}") for _, name, _ in VIDEO_REFERENCES)]
+                   for m in VIDEO_METRICS for t in ("0.5s", "1.5s")])
         rep.text(f"FID (+0.5 s / +1.5 s): {v.get('model_fid_0.5s')} / {v.get('model_fid_1.5s')} "
                  f"({metrics.get('fid_extractor', 'n/a')})")
         values = {"model": {k: v.get(f"model_{k}") for k in ("psnr_0.5s", "psnr_1.5s")},
