@@ -4,6 +4,8 @@
     tools/model_card_metrics.py --planning out/card/planning --planning-direct out/card/planning_direct \
         --vqa out/card/vqa --video out/card/video
 
+(--vqa and --video may be left out: the tables of the sections given.)
+
 Each folder holds the metrics.json that `doe-ros eval TASK --out FOLDER` wrote.
 """
 
@@ -43,6 +45,22 @@ def planning_table(m: dict, direct: dict | None) -> list[str]:
                    f"{num(r['l2_2s_uniad'])} | {num(r['l2_3s_uniad'])} | {num(r['collision_1s'], pct=True)} | "
                    f"{num(r['collision_2s'], pct=True)} | {num(r['collision_3s'], pct=True)} | "
                    f"{num(r['collision_omnidrive_3s'], pct=True)} |")
+    return out
+
+
+def scenario_table(m: dict, direct: dict | None) -> list[str]:
+    """Per scenario: L2 at 3 s, ST-P3 collisions at 3 s and the longitudinal / lateral bias at 3 s of each planner."""
+    runs = [("reasoned", m, "model")] + ([("direct", direct, "model")] if direct is not None else []) \
+        + [("constant velocity", m, "constant_velocity")]
+    out = ["| scenario | samples | " + " | ".join(f"L2 3s {n}" for n, _, _ in runs) + " | "
+           + " | ".join(f"coll. 3s {n}" for n, _, _ in runs) + " | "
+           + " | ".join(f"along / across 3s {n}" for n, _, _ in runs) + " |",
+           "|---|---|" + "---|" * (3 * len(runs))]
+    for g in m["by_scenario"]:
+        rows = [run["by_scenario"][g][key] for _, run, key in runs]
+        out.append(f"| {g} | {int(rows[0]['num_samples'])} | " + " | ".join(num(r["l2_3s"]) for r in rows) + " | "
+                   + " | ".join(num(r["collision_3s"], pct=True) for r in rows) + " | "
+                   + " | ".join(f"{r['longitudinal_bias_3s']:+.2f} / {r['lateral_bias_3s']:+.2f}" for r in rows) + " |")
     return out
 
 
@@ -86,12 +104,18 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--planning", type=Path, required=True)
     p.add_argument("--planning-direct", type=Path)
-    p.add_argument("--vqa", type=Path, required=True)
-    p.add_argument("--video", type=Path, required=True)
+    p.add_argument("--vqa", type=Path)
+    p.add_argument("--video", type=Path)
     a = p.parse_args(argv)
-    lines = ["### Planning", "", *planning_table(load(a.planning), load(a.planning_direct)), "",
-             "### Perception and QA", "", *vqa_tables(load(a.vqa)), "",
-             "### Prediction", "", *video_table(load(a.video))]
+    planning, direct = load(a.planning), load(a.planning_direct)
+    lines = ["### Planning", "", *planning_table(planning, direct), ""]
+    if planning.get("by_scenario"):
+        lines += ["By scenario (signed errors along / across the expert's heading at 3 s, m: along < 0 is behind "
+                  "it, across > 0 left of it):", "", *scenario_table(planning, direct), ""]
+    if a.vqa:
+        lines += ["### Perception and QA", "", *vqa_tables(load(a.vqa)), ""]
+    if a.video:
+        lines += ["### Prediction", "", *video_table(load(a.video))]
     print("\n".join(lines))
     return 0
 

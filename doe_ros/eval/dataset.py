@@ -345,21 +345,28 @@ def load_model_info(cfg: EvalConfig) -> dict:
 
 
 def _score_planning(source: SampleSource, results: list[dict], cfg: EvalConfig) -> dict:
-    from doe_ros.eval.metrics.planning import CONVENTIONS, PlanningAccumulator  # no torch import for baselines
+    from doe_ros.eval.metrics.planning import (  # no torch import for baselines
+        CONVENTIONS,
+        TRACK_CONVENTIONS,
+        PlanningAccumulator,
+    )
 
-    accs = {"constant_velocity": PlanningAccumulator(), "expert": PlanningAccumulator()}
-    if any("model" in r for r in results):
-        accs["model"] = PlanningAccumulator()
+    names = ["constant_velocity", "expert"] + (["model"] if any("model" in r for r in results) else [])
+    accs = {name: PlanningAccumulator() for name in names}
     for r in results:
         s = source[r["index"]]
-        gt, valid, agents = s.future_plan[None], s.future_valid[None], [list(s.agents)]
-        accs["constant_velocity"].add(r["cv"][None], gt, valid, agents)
-        accs["expert"].add(gt, gt, valid, agents)
-        if "model" in accs:
-            accs["model"].add(r["model"][None], gt, valid, agents)
-    return {"planning": {name: acc.compute() for name, acc in accs.items()}, "conventions": CONVENTIONS,
-            "baselines": {"constant_velocity": "last ego motion of the history repeated over the horizon",
-                          "expert": "the ground-truth plan itself (pipeline check: L2 0, no collision)"}}
+        gt, valid, agents, group = s.future_plan[None], s.future_valid[None], [list(s.agents)], [s.scenario]
+        plans = {"constant_velocity": r["cv"], "expert": s.future_plan, "model": r.get("model")}
+        for name, acc in accs.items():
+            acc.add(plans[name][None], gt, valid, agents, group)
+    out = {"planning": {name: acc.compute() for name, acc in accs.items()},
+           "conventions": {**CONVENTIONS, **TRACK_CONVENTIONS},
+           "baselines": {"constant_velocity": "last ego motion of the history repeated over the horizon",
+                         "expert": "the ground-truth plan itself (pipeline check: L2 0, no collision)"}}
+    scenarios = accs["expert"].groups
+    if len(scenarios) > 1:  # where each planner misses (the built-in world's scenarios; nuScenes is one)
+        out["by_scenario"] = {g: {name: acc.compute(g) for name, acc in accs.items()} for g in scenarios}
+    return out
 
 
 def _score_vqa(source: SampleSource, results: list[dict], cfg: EvalConfig) -> dict:
@@ -467,6 +474,19 @@ def write_report(metrics: dict, out: Path) -> Path:
                      metrics["planning"][n].get(family.format("avg").replace("avgs", "avg")),
                      metrics["planning"][n].get("num_samples")] for n in names]
             rep.table(["policy", "1s", "2s", "3s", "avg", "samples"], rows)
+        rivals = [n for n in names if n != "expert"]  # the expert's errors are 0 by construction
+        rep.heading("error along / across the expert's heading (m, at the waypoint; bias: signed mean)", 3)
+        rep.table(["policy", *[f"{axis} {kind} {k}s" for axis in ("longitudinal", "lateral") for kind in ("bias", "abs")
+                               for k in (1, 3)]],
+                  [[n, *[metrics["planning"][n].get(f"{axis}_{kind}_{k}s") for axis in ("longitudinal", "lateral")
+                         for kind in ("bias", "abs") for k in (1, 3)]] for n in rivals])
+        if metrics.get("by_scenario"):
+            rep.heading("by scenario: L2 3s (m, averaged) / collision 3s (ST-P3) / longitudinal and lateral bias 3s", 3)
+            rep.table(["scenario", "samples", *[f"{n} {m}" for n in rivals for m in ("L2", "coll.", "lon.", "lat.")]],
+                      [[g, int(by[rivals[0]].get("num_samples", 0)),
+                        *[by[n].get(key) for n in rivals
+                          for key in ("l2_3s", "collision_3s", "longitudinal_bias_3s", "lateral_bias_3s")]]
+                       for g, by in metrics["by_scenario"].items()])
         series = {n.replace("_", "-"): {f"{k}s": metrics["planning"][n].get(f"l2_{k}s") for k in (1, 2, 3)}
                   for n in names}
         rep.figure(horizon_figure(series, "L2 (m, averaged)", "L2 vs horizon"), "l2_vs_horizon")

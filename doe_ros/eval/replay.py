@@ -65,11 +65,13 @@ class ReplayConfig:
 
 def planning_keys() -> list[str]:
     """Every key `PlanningAccumulator.compute()` reports with samples."""
-    from doe_ros.eval.metrics.planning import CONVENTIONS
+    from doe_ros.eval.metrics.planning import CONVENTIONS, TRACK_CONVENTIONS
 
     keys = ["num_samples", "num_skipped"]
     for pattern in CONVENTIONS:
         keys += [pattern.replace("{k}s", f"{k}s") for k in (1, 2, 3)] + [pattern.replace("{k}s", "avg")]
+    for pattern in TRACK_CONVENTIONS:
+        keys += [pattern.replace("{k}s", f"{k}s") for k in (1, 2, 3)]
     return keys
 
 

@@ -17,7 +17,7 @@ STEPS = 6
 PERIOD = 500_000_000
 
 
-def accelerating_episode(episode_id: str, seed: int) -> EpisodeData:
+def accelerating_episode(episode_id: str, seed: int, scenario: str = "highway") -> EpisodeData:
     """Straight ego whose step length grows by 1 m per frame: step i moves 10 + i metres."""
     rng = np.random.default_rng(seed)
     x = np.concatenate([[0.0], np.cumsum(10.0 + np.arange(FRAMES + STEPS))])  # x[i] = pose of frame i
@@ -42,9 +42,9 @@ def accelerating_episode(episode_id: str, seed: int) -> EpisodeData:
                                                   np.zeros(STEPS)])),),
             description=f"The ego lane ahead is empty. Frame {i}.",
             facts={"lane_index": 1, "lead_present": False, "lead_distance": None, "lead_rel_speed": None},
-            scenario="highway", episode_id=episode_id, frame_index=i,
+            scenario=scenario, episode_id=episode_id, frame_index=i,
         ))
-    meta = EpisodeMeta(episode_id=episode_id, scenario="highway", source="test")
+    meta = EpisodeMeta(episode_id=episode_id, scenario=scenario, source="test")
     return EpisodeData(meta=meta, samples=tuple(samples))
 
 
@@ -67,6 +67,11 @@ def test_constant_velocity_l2_is_hand_checkable(shards, tmp_path):
     assert cv["l2_3s"] == pytest.approx((1 + 3 + 6 + 10 + 15 + 21) / 6)
     assert cv["l2_1s_uniad"] == pytest.approx(3.0) and cv["l2_3s_uniad"] == pytest.approx(21.0)
     assert cv["collision_avg"] == 0.0
+    # ... all of it behind the expert, none of it beside: at waypoint 2k-1 the error is -e_{2k-1}
+    assert [cv[f"longitudinal_bias_{k}s"] for k in (1, 2, 3)] == pytest.approx([-3.0, -10.0, -21.0])
+    assert cv["longitudinal_abs_3s"] == pytest.approx(21.0)
+    assert cv["lateral_bias_3s"] == pytest.approx(0.0) and cv["lateral_abs_3s"] == pytest.approx(0.0)
+    assert "by_scenario" not in metrics  # one scenario: the totals say it all
     expert = metrics["planning"]["expert"]
     assert expert["l2_avg"] == 0.0 and expert["num_samples"] == 12
     assert "model" not in metrics["planning"]
@@ -79,6 +84,24 @@ def test_constant_velocity_plan_of_a_first_frame_uses_the_speed():
     sample = accelerating_episode("c", 3).samples[0]
     plan = constant_velocity_baseline(sample, 3)
     np.testing.assert_allclose(plan[:, 0], [9.0, 18.0, 27.0])
+
+
+def test_planning_by_scenario(tmp_path):
+    data = tmp_path / "shards"
+    # the second episode accelerates the same way: its CV errors are the first's; 18 frames with all 6 futures
+    episodes = [accelerating_episode("a", 1, "merge"), accelerating_episode("b", 2, "highway"),
+                accelerating_episode("c", 3, "merge")]
+    write_shards(episodes, data, shard_size=7)
+    metrics = evaluate(EvalConfig(task="planning", data=str(data), model="none"), progress=False)
+    by = metrics["by_scenario"]
+    assert list(by) == ["highway", "merge"]
+    assert [by[g]["constant_velocity"]["num_samples"] for g in by] == [6, 12]
+    assert [by[g]["expert"]["num_skipped"] for g in by] == [6, 12]
+    for g in by:
+        assert by[g]["constant_velocity"]["l2_3s"] == pytest.approx(56 / 6)
+        assert by[g]["constant_velocity"]["longitudinal_bias_1s"] == pytest.approx(-3.0)
+    report = write_report(metrics, tmp_path / "report")
+    assert "by scenario" in report.read_text()
 
 
 def test_planning_with_an_untrained_model_over_two_workers(shards):

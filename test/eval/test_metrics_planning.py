@@ -14,6 +14,7 @@ from doe_ros.eval.metrics.planning import (
     PlanningAccumulator,
     box_collisions,
     l2_errors,
+    track_errors,
 )
 
 ALL_VALID = np.ones((1, 6), dtype=bool)
@@ -144,6 +145,33 @@ def test_invalid_futures_follow_the_vad_rule():
     m = acc.compute()
     assert m["num_samples"] == 2 and m["num_skipped"] == 1
     assert m["l2_3s"] == pytest.approx(3.0) and m["l2_1s_uniad"] == pytest.approx(3.0)
+
+
+def test_track_errors_follow_the_expert_heading():
+    # the expert drives along +y (yaw 90 deg): ahead of it is +y, its left is -x
+    gt = np.array([[[0.0, 5.0, math.pi / 2]]])
+    for pred, along_across in (([0.0, 6.0], [1.0, 0.0]), ([-1.0, 5.0], [0.0, 1.0]), ([2.0, 3.0], [-2.0, -2.0])):
+        np.testing.assert_allclose(track_errors(np.array([[pred]]), gt)[0, 0], along_across, atol=1e-12)
+    # 2-column plans: the ego axes
+    np.testing.assert_allclose(track_errors(np.array([[[1.0, -2.0]]]), np.zeros((1, 1, 2)))[0, 0], [1.0, -2.0])
+
+
+def test_groups_are_scored_apart():
+    gt = np.tile(straight(np.arange(1, 7) * 5.0)[None], (4, 1, 1))
+    pred = gt + np.array([[[1.0, 0.0]], [[3.0, 0.0]], [[0.0, 2.0]], [[0.0, 0.0]]])
+    valid = np.ones((4, 6), bool)
+    valid[3, 5] = False
+    acc = PlanningAccumulator()
+    acc.add(pred, gt, valid, groups=["a", "a", "b", "b"])
+    assert acc.groups == ["a", "b"] and acc.num_skipped == 1
+    a, b, both = acc.compute("a"), acc.compute("b"), acc.compute()
+    assert a["num_samples"] == 2 and a["num_skipped"] == 0 and b["num_samples"] == 1 and b["num_skipped"] == 1
+    assert a["l2_3s"] == pytest.approx(2.0) and a["longitudinal_bias_3s"] == pytest.approx(2.0)
+    assert b["lateral_bias_1s"] == pytest.approx(2.0) and b["longitudinal_abs_1s"] == pytest.approx(0.0)
+    assert both["num_samples"] == 3 and both["l2_1s"] == pytest.approx(2.0)
+    only_a = PlanningAccumulator()
+    only_a.add(pred[:2], gt[:2], valid[:2])
+    assert only_a.compute() == a
 
 
 def test_accumulates_batches_and_handles_empty():

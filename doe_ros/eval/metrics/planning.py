@@ -21,6 +21,12 @@ Which number is which (eval_conventions.md 1.2-1.4):
 Collision values are fractions in [0, 1]; the papers print them in percent (x100). `*_avg` is the mean of
 the 1 s, 2 s and 3 s values ("Avg." column, eval_conventions.md 1.1).
 
+Where the L2 comes from (no paper reports these; they say why a planner misses):
+- `longitudinal_bias_{k}s` / `lateral_bias_{k}s` — the signed error at waypoint 2k-1 along and across the
+  expert's heading there (GT yaw; the ego x axis for 2-column plans), averaged over samples: longitudinal
+  < 0 is behind the expert (too slow), lateral > 0 is left of it.
+- `longitudinal_abs_{k}s` / `lateral_abs_{k}s` — the same components' mean absolute value.
+
 Invalid futures follow VAD (eval_conventions.md 1.6): "`fut_valid_flag` is True only if 6 next samples
 exist in the scene ... Invalid samples contribute nothing and are left out of the denominator
 (`num_valid`)". OmniDrive's rule is the same ("a sample is scored only if `gt_planning_mask[0].all()`").
@@ -53,6 +59,13 @@ CONVENTIONS = {
     "collision_{k}s_uniad": "collision fraction, ST-P3 grid/box, flag at step 2k-1 (UniAD)",
     "collision_omnidrive_{k}s": "collision fraction, OmniDrive grid/yaw-aware box, any of the first 2k steps (max)",
     "collision_doe1_{k}s": "collision fraction, OmniDrive grid/yaw-aware box, mean over the first 2k steps (Doe-1)",
+}
+# ... and the error components (not published by any paper: they say why a planner misses; no "avg" key)
+TRACK_CONVENTIONS = {
+    "longitudinal_bias_{k}s": "signed error (m) at waypoint 2k-1 along the expert's heading (< 0: behind it)",
+    "lateral_bias_{k}s": "signed error (m) at waypoint 2k-1 across the expert's heading (> 0: left of it)",
+    "longitudinal_abs_{k}s": "mean |error| (m) at waypoint 2k-1 along the expert's heading",
+    "lateral_abs_{k}s": "mean |error| (m) at waypoint 2k-1 across the expert's heading",
 }
 
 
@@ -114,6 +127,18 @@ def l2_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     if pred.shape[:2] != gt.shape[:2] or pred.ndim != 3 or pred.shape[-1] < 2 or gt.shape[-1] < 2:
         raise ValueError(f"plans must both be (N, T, 2|3); got pred {pred.shape} and gt {gt.shape}")
     return np.linalg.norm(pred[..., :2] - gt[..., :2], axis=-1)
+
+
+def track_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Per-step (along, across) components of pred - gt in the expert's heading at that step: (N, T, 2|3) x2
+    -> (N, T, 2). The heading is the GT yaw (third column); a 2-column GT plan points along the ego x axis."""
+    pred, gt = np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
+    if pred.shape[:2] != gt.shape[:2] or pred.ndim != 3 or pred.shape[-1] < 2 or gt.shape[-1] < 2:
+        raise ValueError(f"plans must both be (N, T, 2|3); got pred {pred.shape} and gt {gt.shape}")
+    d = pred[..., :2] - gt[..., :2]
+    yaw = gt[..., 2] if gt.shape[-1] > 2 else np.zeros(gt.shape[:2])
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
 
 
 def horizon_table(per_step: np.ndarray, mode: str) -> dict[int, float]:
@@ -242,47 +267,69 @@ def masked_collisions(pred: np.ndarray, gt: np.ndarray, agents: Sequence[AgentLi
 
 
 class PlanningAccumulator:
-    """Collects batches of plans and reports every L2 and collision convention at once."""
+    """Collects batches of plans and reports every L2 and collision convention at once, over all samples or
+    over the samples of one group (`add(..., groups=)`, e.g. the scenario)."""
 
     def __init__(self, stp3: CollisionConfig = STP3, omnidrive: CollisionConfig = OMNIDRIVE):
         """Keep per-sample step errors and collision flags; geometries default to the published ones."""
         self.stp3, self.omnidrive = stp3, omnidrive
         self._errors: list[np.ndarray] = []
+        self._track: list[np.ndarray] = []
         self._coll_stp3: list[np.ndarray] = []
         self._coll_omni: list[np.ndarray] = []
-        self.num_skipped = 0
+        self._groups: list[str] = []  # of each kept sample
+        self._skipped: list[str] = []  # the group of each skipped sample
+
+    @property
+    def num_skipped(self) -> int:
+        """Samples left out for an invalid future (VAD rule)."""
+        return len(self._skipped)
+
+    @property
+    def groups(self) -> list[str]:
+        """The groups samples were added under, sorted."""
+        return sorted(set(self._groups) | set(self._skipped))
 
     def add(self, pred: np.ndarray, gt: np.ndarray, valid: np.ndarray,
-            agents: Sequence[Sequence[AgentLike]] | None = None) -> None:
-        """Add N samples: plans (N, T, 2|3), gt validity (N, T) bool, and per sample its agents (or None)."""
+            agents: Sequence[Sequence[AgentLike]] | None = None, groups: Sequence[str] | None = None) -> None:
+        """Add N samples: plans (N, T, 2|3), gt validity (N, T) bool, per sample its agents (or None) and its
+        group name (or "")."""
         pred, gt = np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
         valid = np.asarray(valid, dtype=bool)
-        errors = l2_errors(pred, gt)
+        errors, track = l2_errors(pred, gt), track_errors(pred, gt)
         if valid.shape != errors.shape:
             raise ValueError(f"valid must be {errors.shape} like the plans, got {valid.shape}")
         if agents is None:
             agents = [[] for _ in range(len(pred))]
-        if len(agents) != len(pred):
-            raise ValueError(f"agents must hold one list per sample ({len(pred)}), got {len(agents)}")
+        if groups is None:
+            groups = [""] * len(pred)
+        if len(agents) != len(pred) or len(groups) != len(pred):
+            raise ValueError(f"agents and groups must hold one entry per sample ({len(pred)}), "
+                             f"got {len(agents)} and {len(groups)}")
         for i in range(len(pred)):
             # VAD rule: a sample without all T valid future steps is left out of sums and count.
             if not valid[i].all():
-                self.num_skipped += 1
+                self._skipped.append(str(groups[i]))
                 continue
             if not np.all(np.isfinite(pred[i, :, :2])):
                 raise ValueError(f"predicted plan of sample {i} has non-finite waypoints")
             self._errors.append(errors[i])
+            self._track.append(track[i])
             self._coll_stp3.append(masked_collisions(pred[i], gt[i], agents[i], self.stp3))
             self._coll_omni.append(masked_collisions(pred[i], gt[i], agents[i], self.omnidrive))
+            self._groups.append(str(groups[i]))
 
-    def compute(self) -> dict[str, float]:
-        """All metrics as floats (see the module docstring for each key's convention); NaN with no samples."""
-        out: dict[str, float] = {"num_samples": float(len(self._errors)), "num_skipped": float(self.num_skipped)}
-        if not self._errors:
+    def compute(self, group: str | None = None) -> dict[str, float]:
+        """All metrics as floats (see the module docstring for each key's convention) over every sample, or
+        over those of `group`; NaN with no samples."""
+        keep = [i for i, g in enumerate(self._groups) if group is None or g == group]
+        skipped = sum(1 for g in self._skipped if group is None or g == group)
+        out: dict[str, float] = {"num_samples": float(len(keep)), "num_skipped": float(skipped)}
+        if not keep:
             return out
-        errors = np.stack(self._errors)
-        stp3 = np.stack(self._coll_stp3).astype(np.float64)
-        omni = np.stack(self._coll_omni).astype(np.float64)
+        errors = np.stack([self._errors[i] for i in keep])
+        stp3 = np.stack([self._coll_stp3[i] for i in keep]).astype(np.float64)
+        omni = np.stack([self._coll_omni[i] for i in keep]).astype(np.float64)
         omni_any = np.maximum.accumulate(omni, axis=1)  # max over the first 2k steps == running max at 2k-1
         tables = {
             "l2_{}s": horizon_table(errors, "avg"),
@@ -297,4 +344,9 @@ class PlanningAccumulator:
                 out[pattern.format(k)] = value
             # "Avg." = mean of the 1/2/3 s columns (eval_conventions.md 1.1).
             out[pattern.format("avg").replace("avgs", "avg")] = float(np.mean(list(table.values())))
+        track = np.stack([self._track[i] for i in keep])
+        for i, axis in enumerate(("longitudinal", "lateral")):
+            for kind, values in (("bias", track[..., i]), ("abs", np.abs(track[..., i]))):
+                for k, value in horizon_table(values, "per_step").items():
+                    out[f"{axis}_{kind}_{k}s"] = value  # TRACK_CONVENTIONS
         return out
