@@ -19,7 +19,16 @@ from pathlib import Path
 from tqdm import tqdm
 
 from doe_ros.data.schema import EpisodeData, episode_id_for, from_world
-from doe_ros.data.splits import HELDOUT_SPLIT, SCENARIOS, SPLIT_NAMES, TRAIN_SPLIT, check_disjoint, check_heldout
+from doe_ros.data.splits import (
+    EVAL_SPLITS,
+    HELDOUT_SPLIT,
+    SCENARIOS,
+    SPLIT_NAMES,
+    TRAIN_SPLIT,
+    check_disjoint,
+    check_heldout,
+    is_eval_split,
+)
 from doe_ros.errors import UserError
 
 FORMATS = ("bag", "shards")
@@ -60,12 +69,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"scenario(s): {', '.join(SCENARIOS)} or all")
     parser.add_argument("--episodes", type=int, default=1, help="episodes per scenario (default 1)")
     parser.add_argument("--seed", type=int, default=None,
-                        help=f"first seed (default 0; {HELDOUT_SPLIT.first_seed} for --split heldout)")
+                        help=f"first seed (default 0; {HELDOUT_SPLIT.first_seed} for --split heldout, "
+                             f"{EVAL_SPLITS['val'].first_seed} for --split val)")
     parser.add_argument("--out", required=True, type=Path, help="output folder")
     parser.add_argument("--format", choices=FORMATS, default="bag", help="one MCAP bag per episode, or shards")
     parser.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
     parser.add_argument("--split", choices=sorted(SPLIT_NAMES), default="train",
-                        help=f"train (refuses held-out seeds, drops expert crashes) or heldout ({HELDOUT_SPLIT.name})")
+                        help=f"train (refuses evaluation seeds, drops expert crashes), heldout ({HELDOUT_SPLIT.name}: "
+                             f"reported metrics) or val ({EVAL_SPLITS['val'].name}: choosing settings)")
     parser.add_argument("--frames", type=int, default=None, help="frames per episode (default: scenario preset)")
     parser.add_argument("--image-size", default=None, metavar="WxH", help="camera size (default 256x144)")
     parser.add_argument("--shard-size", type=int, default=1000, help="samples per shard (--format shards)")
@@ -118,7 +129,7 @@ def plan_tasks(scenarios: list[str], episodes: int, seed: int, split: str, fmt: 
             what = f"training split ({scenario} seeds {seeds[0]}..{seeds[-1]})"
             check_disjoint(seeds, scenario=scenario, what=what)
         else:
-            check_heldout(scenario, seeds)
+            check_heldout(scenario, seeds, EVAL_SPLITS[split])
     tasks = [Task(s, k, overrides, fmt, str(out), split_name, compress) for s in scenarios for k in seeds]
     if fmt == "bag":
         bags = [out / episode_id_for(t.scenario, t.seed) for t in tasks]
@@ -130,8 +141,9 @@ def plan_tasks(scenarios: list[str], episodes: int, seed: int, split: str, fmt: 
 
 
 def keeps(split: str, expert_crashed: bool) -> bool:
-    """Whether an episode goes into `split`: training splits drop expert crashes; held-out keeps (flags) them."""
-    return split == HELDOUT_SPLIT.name or not expert_crashed
+    """Whether an episode goes into `split`: training splits drop expert crashes; evaluation splits keep (flag)
+    them."""
+    return is_eval_split(split) or not expert_crashed
 
 
 def run_task(task: Task) -> TaskResult:
@@ -214,7 +226,8 @@ def run(args: argparse.Namespace) -> int:
     scenarios = parse_scenarios(args.scenario)
     if args.workers < 1 or args.shard_size < 1:
         raise UserError(f"--workers {args.workers} / --shard-size {args.shard_size}: expected at least 1")
-    seed = args.seed if args.seed is not None else (HELDOUT_SPLIT.first_seed if args.split == "heldout" else 0)
+    seed = args.seed if args.seed is not None else (EVAL_SPLITS[args.split].first_seed if args.split in EVAL_SPLITS
+                                                    else 0)
     overrides = world_overrides(args.frames, args.image_size)
     out: Path = args.out
     tasks = plan_tasks(scenarios, args.episodes, seed, args.split, args.format, out, overrides,

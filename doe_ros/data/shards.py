@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from doe_ros.data.schema import QA, Agent, EpisodeData, EpisodeMeta, Sample, dumps, rows_or_none
-from doe_ros.data.splits import HELDOUT_SPLIT, check_disjoint
+from doe_ros.data.splits import check_disjoint, is_eval_split
 from doe_ros.errors import UserError
 
 MANIFEST = "manifest.json"
@@ -92,7 +92,7 @@ def write_shards(
 ) -> Path:
     """Write episodes (streamed, in order) into shards of `shard_size` samples; returns the manifest path.
 
-    A split other than the held-out one must not contain held-out (scenario, seed) pairs (UserError).
+    A split other than an evaluation split must not contain evaluation (scenario, seed) pairs (UserError).
     """
     if shard_size < 1:
         raise ValueError(f"shard_size must be >= 1, got {shard_size}")
@@ -116,7 +116,7 @@ def write_shards(
 
     for episode in episodes:
         meta = episode.meta
-        if split != HELDOUT_SPLIT.name and meta.seed is not None:
+        if not is_eval_split(split) and meta.seed is not None:
             check_disjoint([meta.seed], scenario=meta.scenario, what=f"training split {split!r}")
         if not episode.samples:
             continue

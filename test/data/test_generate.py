@@ -49,6 +49,8 @@ def test_training_split_refuses_held_out_seeds(tmp_path):
     assert run.returncode == 1 and "overlaps the held-out split 'heldout-v1'" in run.stderr
     run = _doe_ros("world", "--scenario", "merge", "--split", "heldout", "--seed", "5", "--out", "x", cwd=tmp_path)
     assert run.returncode == 1 and "not in the held-out split" in run.stderr
+    run = _doe_ros("world", "--scenario", "merge", "--split", "val", "--seed", "900000", "--out", "x", cwd=tmp_path)
+    assert run.returncode == 1 and "not in the validation split 'val-v1'" in run.stderr
     assert not (tmp_path / "x").exists()
 
 
@@ -92,7 +94,7 @@ def test_argument_parsing():
 
 def test_expert_crashes_are_dropped_from_training_splits_only():
     assert keeps("train", expert_crashed=False) and not keeps("train", expert_crashed=True)
-    assert keeps("heldout-v1", expert_crashed=True)
+    assert keeps("heldout-v1", expert_crashed=True) and keeps("val-v1", expert_crashed=True)
 
 
 def test_world_command_reports_excluded_crashes(tmp_path):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from doe_ros.data.splits import HELDOUT_SPLIT, SCENARIOS, check_disjoint, check_heldout
+from doe_ros.data.splits import HELDOUT_SPLIT, SCENARIOS, VALIDATION_SPLIT, check_disjoint, check_heldout
 from doe_ros.errors import UserError
 
 
@@ -22,9 +22,14 @@ def test_overlap_is_refused():
     with pytest.raises(UserError, match="held-out"):
         check_disjoint([900_050], scenario="intersection")
     check_disjoint([900_050], scenario="nuscenes")  # not a built-in scenario: nothing held out
+    with pytest.raises(UserError, match=r"overlaps the validation split 'val-v1' \(1 seed\(s\): 800099\)"):
+        check_disjoint([799_999, 800_099, 800_100])
 
 
 def test_heldout_generation_must_stay_inside_the_split():
     check_heldout("merge", range(900_000, 900_100))
     with pytest.raises(UserError, match=r"\[900100\].*not in the held-out split"):
         check_heldout("merge", [900_099, 900_100])
+    check_heldout("merge", [800_000, 800_099], VALIDATION_SPLIT)
+    with pytest.raises(UserError, match=r"\[900000\].*not in the validation split 'val-v1'"):
+        check_heldout("merge", [900_000], VALIDATION_SPLIT)
