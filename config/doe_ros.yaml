@@ -22,6 +22,10 @@
     fresh_frame_wait: 0.05         # s; wait for the next frame rather than run on a stale one (0 = off)
     diagnostic_updater:
       period: 1.0                  # s between /diagnostics messages
+    # Decoding defaults come from the checkpoint (config.json "sampling"); set any of these to override:
+    # text.temperature / text.top_k / text.draft (descriptions), answer.temperature / answer.top_k,
+    # image.temperature / image.top_k / image.cfg_scale (predictor), plan.top_p (planner: the nucleus
+    # mass of each plan value's mean).
 
     # perception
     description_topic: doe/description

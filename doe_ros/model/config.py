@@ -59,6 +59,7 @@ class SamplingConfig:
     # plans: each bin is the nucleus mean of the model's distribution (decode.nucleus_mean_id), not the
     # argmax (Doe-1); both are greedy and deterministic
     plan_value_mean: bool = False
+    plan_top_p: float = 0.9           # ... the mass of that nucleus (0: the argmax)
     seed: int = 0
     # text turns verify drafts taken from the last text of the same turn (the previous frame's description,
     # the last answer to the same question) several tokens per forward pass: the same distribution
@@ -167,9 +168,10 @@ class DoeConfig:
             plan_encoding="per_step",
             # Doe samples images from the top 200 of 8192 codes; a 1024-code book gets 64 (a proportional 25
             # makes small codebooks collapse onto a few flat textures)
-            # plans decode each bin as the nucleus mean: held-out L2 at 3 s 36% lower than the argmax at
-            # 500 training steps (4.6 vs 7.3 m over 60 samples), see MODEL.md
-            sampling=SamplingConfig(image_top_k=64, plan_value_mean=True),
+            # plans decode each bin as the mean of its 30% nucleus: chosen on the validation split val-v1
+            # (L2 at 3 s 1.74 m; the argmax ..., a 90% nucleus 2.69 m: its far tail pulled plans short), see
+            # MODEL.md "Decoding"
+            sampling=SamplingConfig(image_top_k=64, plan_value_mean=True, plan_top_p=0.3),
         )
 
     @classmethod

@@ -40,12 +40,14 @@ class SampleSpec:
     """How one modality is sampled: temperature 0 = greedy argmax; top_k 0 = no truncation.
 
     `value_mean` (number and action bins only): instead of the most likely bin, the bin nearest the
-    probability-weighted mean of the likeliest bins (the `VALUE_TOP_P` nucleus); deterministic.
+    probability-weighted mean of the likeliest bins holding `top_p` of the mass (the nucleus; top_p 0: the
+    most likely bin alone); deterministic.
     """
 
     temperature: float = 0.0
     top_k: int = 0
     value_mean: bool = False
+    top_p: float = 0.9
 
 
 GREEDY = SampleSpec()
@@ -246,12 +248,12 @@ def guided_scores(cond: torch.Tensor, uncond: torch.Tensor, scale: float) -> tor
     return scale * (cond - uncond) + uncond
 
 
-VALUE_TOP_P = 0.9  # probability mass of the bins averaged by `value_mean`
 NUCLEUS_TOPK = 256  # nucleus_mean_id looks at this many top ids first (sorting all 7552 ids: 380 us, top 256: 25 us)
 
 
-def nucleus_mean_id(scores: torch.Tensor) -> int:
-    """The id nearest the probability-weighted mean id of the top-p nucleus of masked (V,) scores.
+def nucleus_mean_id(scores: torch.Tensor, top_p: float = 0.9) -> int:
+    """The id nearest the probability-weighted mean id of the top-p nucleus of masked (V,) scores (the
+    likeliest ids whose mass first reaches `top_p`; at least the likeliest one).
 
     For ordered bins (a contiguous id range standing for evenly spaced values) the mean id is the mean
     value: the L2-optimal point estimate of the value under the model, where the argmax of a broad
@@ -261,9 +263,9 @@ def nucleus_mean_id(scores: torch.Tensor) -> int:
     # a trained model's nucleus is a few dozen bins: the top NUCLEUS_TOPK ids, sorted, unless they hold
     # less than the nucleus mass (then every id, as before)
     p, ids = torch.topk(probs, min(NUCLEUS_TOPK, probs.numel()))
-    if float(p.sum()) < VALUE_TOP_P:
+    if float(p.sum()) < top_p:
         p, ids = torch.sort(probs, descending=True)
-    keep = int(torch.searchsorted(torch.cumsum(p, 0), torch.tensor(VALUE_TOP_P)).clamp(max=len(p) - 1)) + 1
+    keep = int(torch.searchsorted(torch.cumsum(p, 0), torch.tensor(top_p)).clamp(max=len(p) - 1)) + 1
     p, ids = p[:keep], ids[:keep]
     mean = float((p * ids.to(p.dtype)).sum() / p.sum())
     nearest = int(round(mean))
@@ -281,7 +283,7 @@ def sample(scores: torch.Tensor, allowed: torch.Tensor, spec: SampleSpec,
     (`generate_text_drafted` relies on it)."""
     scores = scores.float().masked_fill(~allowed, float("-inf"))
     if spec.value_mean:
-        return nucleus_mean_id(scores)
+        return nucleus_mean_id(scores, spec.top_p)
     if spec.temperature <= 0:
         return int(scores.argmax())
     scores = scores / spec.temperature
@@ -516,7 +518,7 @@ def image_block_codes(ids: list[int], layout: "VocabLayout", unit: int = 1) -> t
 
 @torch.inference_mode()
 def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, masks: VocabMasks,
-                mask_ids: list[int], value_mean: bool = False, prefix: Sequence[int] = (),
+                mask_ids: list[int], value_mean: bool = False, top_p: float = 0.9, prefix: Sequence[int] = (),
                 boa_fed: bool = False) -> list[int]:
     """Waypoint 1 under `PlanGrammar` (after `prefix`, a plan prompt not yet fed, if given; with `boa_fed`
     the cache ends with BOA already and `logits` are the next token's, at least over the xy bins), then
@@ -525,11 +527,11 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
     The logits at EOA and all masks but the last (the reference's
     `logits[-27:-2]`) predict the real tokens the masks stand for; each slot is restricted to its bin
     range (BOA/EOA slots are written as anchors). Every bin is the argmax, or with `value_mean` the bin
-    nearest the nucleus mean (`nucleus_mean_id`). Returns 5 * p ids `[BOA x y yaw EOA] x p`; the cache
-    ends up holding the whole plan block including SEP.
+    nearest the mean of its `top_p` nucleus (`nucleus_mean_id`). Returns 5 * p ids `[BOA x y yaw EOA] x p`;
+    the cache ends up holding the whole plan block including SEP.
     """
     lay = masks.layout
-    spec = SampleSpec(value_mean=value_mean)
+    spec = SampleSpec(value_mean=value_mean, top_p=top_p)
     grammar = PlanGrammar(masks)
     if boa_fed:
         grammar.advance(lay.boa)

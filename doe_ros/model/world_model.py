@@ -657,8 +657,9 @@ class DoeWorldModel:
         held = bool(st.plan_prefix)  # at the tip (a task that feeds after the image drops it first)
         prompt = [] if held else self.builder.prompt_ids(self.config.prompts.plan)
         stats.tokens_prompt += len(prompt)
+        s = self.config.sampling
         ids = decode_plan(self.transformer, st.cache, st.prefix_logits, self.masks, self.builder.mask_ids(),
-                          value_mean=self.config.sampling.plan_value_mean, prefix=prompt, boa_fed=held)
+                          value_mean=s.plan_value_mean, top_p=s.plan_top_p, prefix=prompt, boa_fed=held)
         stats.tokens_generated += len(ids)
         return self.action.decode_plan(ids)
 

@@ -111,6 +111,10 @@ SAMPLING_FIELDS: dict[str, list[tuple[str, str, tuple[float, float] | None, str]
         ("top_k", "image_top_k", (0, MAX_TOP_K), "top-k of image tokens (0 = whole codebook)"),
         ("cfg_scale", "cfg_scale", (1.0, 20.0), "classifier-free guidance inside images (1 = off)"),
     ],
+    "plan": [
+        ("top_p", "plan_top_p", (0.0, 1.0), "probability mass of the bins whose mean decodes each plan value, where "
+         "the checkpoint decodes plans by value mean (0 = the most likely bin)"),
+    ],
 }
 
 

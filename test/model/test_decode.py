@@ -260,18 +260,28 @@ def test_value_mean_picks_the_bin_nearest_the_nucleus_mean():
     assert nucleus_mean_id(scores) == 10  # a peaked distribution: its argmax
 
 
-def test_value_mean_of_a_broad_distribution_sorts_everything():
-    from doe_ros.model.decode import NUCLEUS_TOPK, VALUE_TOP_P
+def test_value_mean_nucleus_mass():
+    # two bins of a mode region (10, 14) and a far tail (2): a 90% nucleus averages the tail in too
+    scores = torch.full((20,), -1e4)  # every bin allowed: the mean's own bin is picked
+    scores[[2, 10, 14]] = torch.log(torch.tensor([0.25, 0.4, 0.35]))
+    assert nucleus_mean_id(scores, 0.9) == 9  # {10, 14, 2}: mean 9.4
+    assert nucleus_mean_id(scores, 0.5) == 12  # {10, 14}: mean 11.87
+    assert nucleus_mean_id(scores, 0.0) == 10  # the most likely bin alone
 
-    def by_full_sort(scores):  # the definition: sort all ids, keep the VALUE_TOP_P nucleus, mean id
+
+def test_value_mean_of_a_broad_distribution_sorts_everything():
+    from doe_ros.model.decode import NUCLEUS_TOPK
+
+    def by_full_sort(scores, top_p):  # the definition: sort all ids, keep the top_p nucleus, mean id
         p, ids = torch.sort(torch.softmax(scores, -1), descending=True)
-        keep = int((torch.cumsum(p, 0) < VALUE_TOP_P).sum()) + 1
+        keep = int((torch.cumsum(p, 0) < top_p).sum()) + 1
         return round(float((p[:keep] * ids[:keep]).sum() / p[:keep].sum()))
 
     gen = torch.Generator().manual_seed(0)
     for width in (3.0, 0.05):  # nucleus inside the top NUCLEUS_TOPK ids / far wider than them
         scores = torch.randn(8 * NUCLEUS_TOPK, generator=gen) * width
-        assert nucleus_mean_id(scores) == by_full_sort(scores)
+        for top_p in (0.9, 0.3):
+            assert nucleus_mean_id(scores, top_p) == by_full_sort(scores, top_p)
 
 
 def test_value_mean_plans_stay_valid(model, masks):

@@ -57,6 +57,8 @@ def test_descriptors_have_ranges_and_read_only_flags(ros, model_dir, loaded):
     # sampling defaults come from the checkpoint
     assert node.get_parameter("text.temperature").value == pytest.approx(DoeConfig.tiny().sampling.describe_temperature)
     assert node.get_parameter("text.draft").value is True
+    assert node.get_parameter("plan.top_p").value == pytest.approx(DoeConfig.tiny().sampling.plan_top_p)
+    assert _set(node, "plan.top_p", 0.5).successful and loaded.model.config.sampling.plan_top_p == 0.5
 
 
 @pytest.mark.parametrize(
@@ -69,6 +71,7 @@ def test_descriptors_have_ranges_and_read_only_flags(ros, model_dir, loaded):
         ("text.temperature", 2.5, "out of range"),
         ("text.top_k", -1, "out of range"),
         ("text.draft", 1, "Wrong parameter type"),
+        ("plan.top_p", 1.5, "out of range"),
         ("base_frame_id", "/base link", "invalid frame id"),
         ("base_frame_id", "", "invalid frame id"),
         ("model_path", "/elsewhere", "read-only"),

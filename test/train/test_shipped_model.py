@@ -33,15 +33,22 @@ def model(shipped):
     return DoeWorldModel.from_pretrained(shipped, device="cpu")
 
 
-def heldout_frames(scenario: str, seed: int, size: tuple[int, int]) -> tuple[list[Frame], dict]:
-    """The first FRAMES frames of a held-out episode rendered at the model's input size, and the last one's facts."""
+def heldout_episode(scenario: str, seed: int, size: tuple[int, int], n: int = FRAMES) -> tuple[list[Frame], list]:
+    """The first `n` frames of a held-out episode rendered at the model's input size, as the model's Frames and
+    as the world's (facts, expert plan)."""
     from doe_ros.world.episode import generate_episode
 
     width, height = size
-    ep = generate_episode(scenario, seed, {"frames": FRAMES, "camera": {"width": width, "height": height}})
+    ep = generate_episode(scenario, seed, {"frames": n, "camera": {"width": width, "height": height}})
     frames = [Frame(f.image, f.stamp_ns, None if f.ego_motion is None else np.asarray(f.ego_motion))
               for f in ep.frames]
-    return frames, ep.frames[-1].facts
+    return frames, list(ep.frames)
+
+
+def heldout_frames(scenario: str, seed: int, size: tuple[int, int]) -> tuple[list[Frame], dict]:
+    """The first FRAMES frames of a held-out episode rendered at the model's input size, and the last one's facts."""
+    frames, world = heldout_episode(scenario, seed, size)
+    return frames, world[-1].facts
 
 
 def test_shipped_folder_is_complete_and_within_budget(shipped):
@@ -70,6 +77,7 @@ def test_shipped_model_is_the_trained_builtin(model):
     b = DoeConfig.builtin()
     assert model.config.grid == b.grid and model.config.transformer == b.transformer
     assert model.config.vq == b.vq
+    assert model.config.sampling == b.sampling  # decoding is not trained: the preset's, as a rerun would save it
     # trained: it speaks the narrator's language (an untrained model's text parses to no facts)
     frames, _ = heldout_frames("highway", 900_000, (model.config.image_width, model.config.image_height))
     model.reset()
@@ -92,6 +100,20 @@ def test_outputs_are_well_formed(model):
     assert len(imagined) == 1
     assert imagined[0].shape == (model.config.image_height, model.config.image_width, 3)
     assert imagined[0].dtype == np.uint8
+
+
+def test_direct_plans_keep_the_highway_speed(model):
+    # on a held-out highway the expert keeps ~25 m/s: the first waypoint (0.5 s) of a plan straight from the
+    # image must travel what the expert travels, within 0.5 m on average over the frames after a full history
+    # (plan values decoded from a too wide nucleus fell ~2 m short here: MODEL.md, "Decoding")
+    frames, world = heldout_episode("highway", 900_004, (model.config.image_width, model.config.image_height),
+                                    n=model.config.history_frames + 3)
+    model.reset()
+    errors = []
+    for t in range(model.config.history_frames - 1, len(frames)):
+        plan = model.plan(frames[: t + 1], reason=False)
+        errors.append(plan[0, 0] - world[t].future_plan[0, 0])
+    assert np.mean(np.abs(errors)) < 0.5, errors
 
 
 @pytest.mark.parametrize("scenario,seed", HELDOUT_CASES)
