@@ -17,8 +17,8 @@ from doe_ros.world.config import SCENARIOS
 
 
 @dataclass(frozen=True)
-class HeldOutSplit:
-    """A fixed evaluation set: scenarios x a contiguous seed range [first_seed, first_seed + count)."""
+class EvalSplit:
+    """A fixed evaluation set, never trained on: scenarios x the seeds [first_seed, first_seed + count)."""
 
     name: str
     scenarios: tuple[str, ...]
@@ -28,11 +28,11 @@ class HeldOutSplit:
 
     @property
     def seeds(self) -> range:
-        """The held-out seeds (the same for every scenario)."""
+        """The split's seeds (the same for every scenario)."""
         return range(self.first_seed, self.first_seed + self.count)
 
     def contains(self, scenario: str, seed: int) -> bool:
-        """Whether (scenario, seed) belongs to the held-out set."""
+        """Whether (scenario, seed) belongs to the split."""
         return scenario in self.scenarios and seed in self.seeds
 
     def pairs(self) -> list[tuple[str, int]]:
@@ -40,9 +40,8 @@ class HeldOutSplit:
         return [(s, k) for s in self.scenarios for k in self.seeds]
 
 
-HELDOUT_SPLIT = HeldOutSplit(name="heldout-v1", scenarios=SCENARIOS, first_seed=900_000, count=100)
-VALIDATION_SPLIT = HeldOutSplit(name="val-v1", scenarios=SCENARIOS, first_seed=800_000, count=100,
-                                kind="validation")
+HELDOUT_SPLIT = EvalSplit(name="heldout-v1", scenarios=SCENARIOS, first_seed=900_000, count=100)
+VALIDATION_SPLIT = EvalSplit(name="val-v1", scenarios=SCENARIOS, first_seed=800_000, count=100, kind="validation")
 EVAL_SPLITS = {"heldout": HELDOUT_SPLIT, "val": VALIDATION_SPLIT}  # CLI name -> split; never trained on
 TRAIN_SPLIT = "train"
 # CLI split names -> the name recorded in manifests and bag metadata.
@@ -68,7 +67,7 @@ def check_disjoint(train_seeds: Iterable[int], scenario: str | None = None, what
             )
 
 
-def check_heldout(scenario: str, seeds: Iterable[int], split: HeldOutSplit = HELDOUT_SPLIT) -> None:
+def check_heldout(scenario: str, seeds: Iterable[int], split: EvalSplit = HELDOUT_SPLIT) -> None:
     """Raise UserError unless every seed of `scenario` lies inside `split` (an evaluation split)."""
     outside = [int(s) for s in seeds if not split.contains(scenario, int(s))]
     if outside:

@@ -121,20 +121,24 @@ OMNIDRIVE = CollisionConfig(name="omnidrive", resolution=0.1, bound=50.0, ego_of
                             yaw_aware=True, include_humans=False)
 
 
-def l2_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """Per-step Euclidean error on (x, y) only, yaw ignored (all codebases): (N, T, 2|3) x2 -> (N, T)."""
+def _plan_pair(pred: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both plans as float64 (N, T, 2|3) arrays of the same N and T (ValueError otherwise)."""
     pred, gt = np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
     if pred.shape[:2] != gt.shape[:2] or pred.ndim != 3 or pred.shape[-1] < 2 or gt.shape[-1] < 2:
         raise ValueError(f"plans must both be (N, T, 2|3); got pred {pred.shape} and gt {gt.shape}")
+    return pred, gt
+
+
+def l2_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Per-step Euclidean error on (x, y) only, yaw ignored (all codebases): (N, T, 2|3) x2 -> (N, T)."""
+    pred, gt = _plan_pair(pred, gt)
     return np.linalg.norm(pred[..., :2] - gt[..., :2], axis=-1)
 
 
 def track_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """Per-step (along, across) components of pred - gt in the expert's heading at that step: (N, T, 2|3) x2
     -> (N, T, 2). The heading is the GT yaw (third column); a 2-column GT plan points along the ego x axis."""
-    pred, gt = np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
-    if pred.shape[:2] != gt.shape[:2] or pred.ndim != 3 or pred.shape[-1] < 2 or gt.shape[-1] < 2:
-        raise ValueError(f"plans must both be (N, T, 2|3); got pred {pred.shape} and gt {gt.shape}")
+    pred, gt = _plan_pair(pred, gt)
     d = pred[..., :2] - gt[..., :2]
     yaw = gt[..., 2] if gt.shape[-1] > 2 else np.zeros(gt.shape[:2])
     c, s = np.cos(yaw), np.sin(yaw)
