@@ -99,8 +99,10 @@ def run(args: argparse.Namespace) -> int:
             base = RecipeConfig.preset(args.scale)
             cfg = RecipeConfig.from_dict(_read_json(args.config), base).on_device(args.device)
             run_recipe(args.out, cfg)
-    finally:
+    except BaseException:
         shutdown()
+        raise
+    shutdown(finished=True)
     return 0
 
 

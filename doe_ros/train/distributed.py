@@ -73,9 +73,15 @@ def init_distributed(device: str = "auto") -> DistEnv:
     return DistEnv(rank=rank, world_size=world, local_rank=local, device=dev)
 
 
-def shutdown() -> None:
-    """Leave the process group (no-op when running alone)."""
+def shutdown(finished: bool = False) -> None:
+    """Leave the process group (no-op when running alone). `finished`: every rank completed its work, so wait
+    for the others first: a rank tearing gloo down while a peer still works (rank 0 saving the model) aborted
+    at exit once in CI ("terminate called without an active exception" in rank 1 while rank 0 saved; 0 of 15
+    runs alone reproduced it). After a failure, leave at once: a barrier would wait for ranks that may never
+    come."""
     if dist.is_initialized():
+        if finished:
+            dist.barrier()
         dist.destroy_process_group()
 
 
