@@ -7,7 +7,9 @@ with its episode history (up to the model's `history_frames`, never across episo
   collision convention (doe_ros/eval/metrics/planning.py). `constant-velocity` repeats the last ego
   motion of the history (the motion since the previous frame; the speed straight ahead on a first
   frame). `expert` is the ground-truth plan itself: L2 0 and no collision by construction (GT-collision
-  steps are masked), a check of the pipeline, not a competitor.
+  steps are masked), a check of the pipeline, not a competitor. Where a planner misses: its error along and
+  across the expert's heading (signed bias, mean absolute) and, when the data holds several scenarios,
+  every metric per scenario (`by_scenario`).
 - vqa: descriptions (BLEU/ROUGE-L/CIDEr-D/METEOR, fact accuracy of `narrator.parse_facts` against the
   frame's facts) and answers to the frame's QA pairs (captions; keyword AP/AR on counterfactual pairs).
 - video: frames imagined along the GT plan vs the episode's real frames at +0.5 s and +1.5 s (PSNR, SSIM,
