@@ -11,6 +11,7 @@ from typing import Any
 
 from doe_ros.errors import check_known, from_known
 from doe_ros.model.action import ActionConfig
+from doe_ros.model.decode import VALUE_TOP_P
 from doe_ros.model.transformer import TransformerConfig
 from doe_ros.model.vocab import VocabLayout, compact_layout
 from doe_ros.model.vq import VQConfig
@@ -57,12 +58,12 @@ class SamplingConfig:
     cfg_scale: float = 3.0            # Lumina-mGPT's default guidance; 1.0 skips the unconditional branch
     max_text_tokens: int = 96
     # plans: each bin is the nucleus mean of the model's distribution (decode.nucleus_mean_id), not the
-    # argmax (Doe-1); both are greedy and deterministic
+    # argmax (Doe-1); both are deterministic
     plan_value_mean: bool = False
-    plan_top_p: float = 0.9           # ... the mass of that nucleus (0: the argmax)
+    plan_top_p: float = VALUE_TOP_P   # ... the mass of that nucleus (0: the argmax)
     seed: int = 0
     # text turns verify drafts taken from the last text of the same turn (the previous frame's description,
-    # the last answer to the same question) several tokens per forward pass: the same distribution
+    # the last answer to the same question) several tokens per forward pass: the same text
     # (decode.generate_text_drafted), fewer passes
     draft_text: bool = True
 
@@ -169,8 +170,8 @@ class DoeConfig:
             # Doe samples images from the top 200 of 8192 codes; a 1024-code book gets 64 (a proportional 25
             # makes small codebooks collapse onto a few flat textures)
             # plans decode each bin as the mean of its 30% nucleus: chosen on the validation split val-v1
-            # (L2 at 3 s 1.74 m; the argmax ..., a 90% nucleus 2.69 m: its far tail pulled plans short), see
-            # MODEL.md "Decoding"
+            # (L2 at 3 s 1.74 m; the argmax 1.89 m, a 90% nucleus 2.69 m: its far tail of low speeds pulled
+            # plans short), see MODEL.md "Decoding of plan values"
             sampling=SamplingConfig(image_top_k=64, plan_value_mean=True, plan_top_p=0.3),
         )
 

@@ -34,6 +34,8 @@ if TYPE_CHECKING:
     from doe_ros.model.vocab import VocabLayout
 
 
+VALUE_TOP_P = 0.9  # default probability mass of the bins averaged by `value_mean`
+
 
 @dataclass(frozen=True)
 class SampleSpec:
@@ -47,7 +49,7 @@ class SampleSpec:
     temperature: float = 0.0
     top_k: int = 0
     value_mean: bool = False
-    top_p: float = 0.9
+    top_p: float = VALUE_TOP_P
 
 
 GREEDY = SampleSpec()
@@ -251,7 +253,7 @@ def guided_scores(cond: torch.Tensor, uncond: torch.Tensor, scale: float) -> tor
 NUCLEUS_TOPK = 256  # nucleus_mean_id looks at this many top ids first (sorting all 7552 ids: 380 us, top 256: 25 us)
 
 
-def nucleus_mean_id(scores: torch.Tensor, top_p: float = 0.9) -> int:
+def nucleus_mean_id(scores: torch.Tensor, top_p: float = VALUE_TOP_P) -> int:
     """The id nearest the probability-weighted mean id of the top-p nucleus of masked (V,) scores (the
     likeliest ids whose mass first reaches `top_p`; at least the likeliest one).
 
@@ -518,7 +520,7 @@ def image_block_codes(ids: list[int], layout: "VocabLayout", unit: int = 1) -> t
 
 @torch.inference_mode()
 def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, masks: VocabMasks,
-                mask_ids: list[int], value_mean: bool = False, top_p: float = 0.9, prefix: Sequence[int] = (),
+                mask_ids: list[int], value_mean: bool = False, top_p: float = VALUE_TOP_P, prefix: Sequence[int] = (),
                 boa_fed: bool = False) -> list[int]:
     """Waypoint 1 under `PlanGrammar` (after `prefix`, a plan prompt not yet fed, if given; with `boa_fed`
     the cache ends with BOA already and `logits` are the next token's, at least over the xy bins), then

@@ -92,7 +92,8 @@ class ParamSpec:
         return desc
 
 
-# Sampling parameters per modality -> the model's SamplingConfig field they set. Plans are always greedy.
+# Sampling parameters per modality -> the model's SamplingConfig field they set. Plans are deterministic
+# (plan.top_p only sets which bins their value mean averages).
 # Their defaults come from the checkpoint (declared after the session loads it); they configure the one
 # shared model of the process, so the last value set by any node wins.
 SAMPLING_FIELDS: dict[str, list[tuple[str, str, tuple[float, float] | None, str]]] = {

@@ -105,7 +105,7 @@ def test_outputs_are_well_formed(model):
 def test_direct_plans_keep_the_highway_speed(model):
     # on a held-out highway the expert keeps ~25 m/s: the first waypoint (0.5 s) of a plan straight from the
     # image must travel what the expert travels, within 0.5 m on average over the frames after a full history
-    # (plan values decoded from a too wide nucleus fell ~2 m short here: MODEL.md, "Decoding")
+    # (plan values decoded from a too wide nucleus fell ~2 m short here: MODEL.md, "Decoding of plan values")
     frames, world = heldout_episode("highway", 900_004, (model.config.image_width, model.config.image_height),
                                     n=model.config.history_frames + 3)
     model.reset()
