@@ -221,11 +221,11 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             *([] if fresh_frame_wait is None else [Parameter("fresh_frame_wait", value=float(fresh_frame_wait))])])
         load_s = time.monotonic() - t_load
         session = nodes[0].session
-        session.use_threads()
         task = "plan" if "planner" in node_names else "describe" if "perception" in node_names else "imagine"
         rng = np.random.default_rng(0)
-        alone = model_alone(session.model, frames or [rng.integers(0, 256, (*hw, 3), dtype=np.uint8)], task,
-                            plan_reasoning, session.history_frames, horizon)
+        # on the session's model thread, where the nodes' calls run too (DriveSession.run)
+        alone = session.run(model_alone, session.model, frames or [rng.integers(0, 256, (*hw, 3), dtype=np.uint8)],
+                            task, plan_reasoning, session.history_frames, horizon)
         for node in nodes:
             executor.add_node(node)
         spin_thread.start()

@@ -218,7 +218,6 @@ class CameraNode(Node, metaclass=ABCMeta):
         while not self._stop.is_set():
             self._wake.wait()
             self._wake.clear()
-            self.session.use_threads()  # per wake-up: the auto count follows the nodes that joined the session
             while self._jobs and not self._stop.is_set():
                 job = self._jobs.popleft()
                 try:

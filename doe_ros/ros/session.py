@@ -4,8 +4,10 @@ Nodes in one process share a session (`DriveSession.get_or_create(config)`), so 
 turned into a `Frame` once, its description is generated once (the planner reuses what perception
 generated, or generates it first itself), its plan once (the predictor imagines along the planner's
 plan) - whichever node asks first computes, the others wait on the model lock and read the cache.
-A node alone computes what it needs. Ego motion for the history comes from odometry between frame
-stamps when odometry arrives, else from the session's own executed plan (its first waypoint).
+A node alone computes what it needs. The model itself runs on one thread of the session
+(`DriveSession.run`), whichever node asks, so the process keeps one OpenMP worker pool. Ego motion for the
+history comes from odometry between frame stamps when odometry arrives, else from the session's own
+executed plan (its first waypoint).
 
 No rclpy here: nodes convert messages and call this class.
 """
@@ -18,7 +20,8 @@ import os
 import threading
 import time
 from collections import OrderedDict, deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -50,6 +53,7 @@ ODOM_EXTRAPOLATE_S = 0.12  # a frame up to this much newer than the newest odome
 ODOM_WAIT_S = 0.2  # how long a newer frame waits for odometry at its stamp when odometry is flowing (a loaded
 # machine can deliver the odometry of a frame tens of ms after its image)
 ODOM_ACTIVE_S = 2.0  # odometry counts as flowing when a sample arrived this recently (monotonic)
+MODEL_THREAD = "doe_model"  # the name of the session's model thread (see DriveSession.run)
 DTYPES = {"auto": None, "float32": "float32", "bfloat16": "bfloat16", "float16": "float16"}
 
 
@@ -237,10 +241,17 @@ class DriveSession:
     def __init__(self, config: SessionConfig):
         self.config = config
         self._users = 0
-        self.use_threads()
         self.model_path = resolve_model_path(config.model_path)
-        self.model = load_model(self.model_path, config.device, config.dtype, config.prefill_dtype,
-                                config.decode_weights)
+        # Every model call runs on this one thread, the load included (see `run`).
+        self._model_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix=MODEL_THREAD,
+                                                initializer=self._mark_model_thread)
+        self._model_ident: int | None = None
+        try:
+            self.model = self.run(load_model, self.model_path, config.device, config.dtype, config.prefill_dtype,
+                                  config.decode_weights)
+        except BaseException:
+            self._model_thread.shutdown(wait=False)
+            raise
         self.model_name = self.model_path.name
         self.device = config.device
         # The model keeps at most its own history_frames of context; more would be encoded for nothing.
@@ -274,11 +285,35 @@ class DriveSession:
             return session
 
     def release(self) -> None:
-        """One user is done; the last one frees the model so a later get_or_create loads afresh."""
+        """One user is done; the last one frees the model (and its thread) so a later get_or_create loads afresh."""
         with DriveSession._instance_lock:
             self._users -= 1
             if self._users <= 0 and DriveSession._instance is self:
                 DriveSession._instance = None
+                self._model_thread.shutdown(wait=False)
+
+    def run(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+        """`fn(*args, **kwargs)` on the session's model thread, with the session's torch threads; its result
+        (or its exception). Every model call of the session goes through here.
+
+        Why one thread: OpenMP gives each thread that runs a parallel region its own pool of worker threads,
+        kept while that thread lives. Once the pools of a process hold more threads than there are cores,
+        libgomp's workers stop spinning between regions and sleep at once (its "throttled" spin count), and
+        each of the hundreds of small regions of a model call then waits for a wake-up. On 2 cores a model
+        loaded in the main thread and run in a node's worker made two pools: the direct plan took p50
+        115-126 ms instead of 87-106 ms with one pool (a second, idle pool made the difference; interleaved
+        runs of the same 40 calls). A call from the model thread itself runs inline.
+        """
+        if threading.get_ident() == self._model_ident:
+            return fn(*args, **kwargs)
+        return self._model_thread.submit(self._on_model_thread, fn, args, kwargs).result()
+
+    def _mark_model_thread(self) -> None:
+        self._model_ident = threading.get_ident()
+
+    def _on_model_thread(self, fn: Callable[..., Any], args: tuple, kwargs: dict) -> Any:
+        self.use_threads()  # per call: the auto count follows the nodes that joined the session
+        return fn(*args, **kwargs)
 
     # --- inputs ----------------------------------------------------------------------------------
 
@@ -365,8 +400,7 @@ class DriveSession:
             return entry.description
         with self._model_lock:
             if entry.description is None:
-                frames = self._frames(entry)
-                entry.description = self.model.describe(frames)
+                entry.description = self.run(self.model.describe, self._frames(entry))
                 self._count("describe_calls")
             else:
                 self._count("describe_hits")
@@ -385,7 +419,7 @@ class DriveSession:
                 reason = self.config.plan_reasoning
                 if reason:
                     self.describe(key)
-                plan = np.asarray(self.model.plan(self._frames(entry), reason=reason), dtype=np.float64)
+                plan = np.asarray(self.run(self.model.plan, self._frames(entry), reason=reason), dtype=np.float64)
                 entry.plan = plan.reshape(-1, 3)
                 self._count("plan_calls")
             else:
@@ -401,9 +435,15 @@ class DriveSession:
         if cached is not None:
             self._count("imagine_hits")
             return cached
-        # Not under the model lock: the model locks its live context only to fork it and generates the
-        # frames in the fork, so the planner and perception keep answering during the seconds this takes.
-        imagined = list(self.model.imagine(self._frames(entry), actions))
+        frames = self._frames(entry)
+        if self._users > 1:
+            # Beside other nodes (bringup), in the caller's thread and not under the model lock: the model
+            # locks its live context only to fork it and generates the frames in the fork, so the planner and
+            # perception keep answering on the model thread during the seconds this takes.
+            self.use_threads()
+            imagined = list(self.model.imagine(frames, actions))
+        else:  # a predictor alone plans and imagines in turn: both on the model thread (one OpenMP pool)
+            imagined = list(self.run(self.model.imagine, frames, actions))
         self._count("imagine_calls")
         with self._state:  # a concurrent call for the same key: the first one stays
             return entry.imagined.setdefault(action_key, imagined)
@@ -417,7 +457,7 @@ class DriveSession:
                 key = next(reversed(self._entries))
         entry = self._entry(key)
         with self._model_lock:
-            text = self.model.answer(self._frames(entry), question)
+            text = self.run(self.model.answer, self._frames(entry), question)
             self._count("answer_calls")
         return text
 
@@ -449,10 +489,9 @@ class DriveSession:
         return self.config.num_threads or auto_threads(_torch_default_threads(), self._users)
 
     def use_threads(self) -> None:
-        """Give the calling thread the session's torch thread count (`threads`); call it in every thread that
-        runs the model, again when nodes may have joined (0.3 us a call). OpenMP keeps the count per thread: one
-        set in the constructor's thread does not reach the node workers, which start with OMP_NUM_THREADS (or
-        all cores) instead."""
+        """Give the calling thread the session's torch thread count (`threads`); `run` calls it on the model
+        thread before every call, as nodes may have joined (0.3 us a call). OpenMP keeps the count per thread:
+        one set in another thread does not reach it."""
         import torch
 
         torch.set_num_threads(self.threads)

@@ -238,20 +238,46 @@ def test_session_threads_follow_the_nodes_that_share_it(model_dir, monkeypatch):
         first.release()
 
 
-def test_session_threads_reach_every_thread_that_runs_the_model(model_dir):
+def test_every_model_call_runs_on_the_session_model_thread_with_its_thread_count(model_dir, monkeypatch):
+    """One thread runs the model (one OpenMP pool in the process): the load and every task, whichever thread
+    asks; the callers' own torch thread count stays as it was. Beside another user (bringup) imagination
+    runs in the caller's thread instead, so the model thread stays free for plans."""
     import torch
 
+    from doe_ros.ros import session as session_module
+
+    def recording(fn, where):
+        def wrapper(*args, **kwargs):
+            where.append((threading.current_thread().name, torch.get_num_threads()))
+            return fn(*args, **kwargs)
+        return wrapper
+
     before = torch.get_num_threads()
-    try:
-        for asked, expected in ((0, _torch_default_threads()), (3, 3)):
-            s = DriveSession.get_or_create(SessionConfig(model_path=str(model_dir), num_threads=asked))
-            try:
-                seen = []
-                worker = threading.Thread(target=lambda: (s.use_threads(), seen.append(torch.get_num_threads())))
-                worker.start()
-                worker.join()
-                assert s.threads == expected and seen == [expected] and torch.get_num_threads() == expected
-            finally:
-                s.release()
-    finally:
-        torch.set_num_threads(before)
+    loaded = []
+    monkeypatch.setattr(session_module, "load_model", recording(session_module.load_model, loaded))
+    for asked, expected in ((0, _torch_default_threads()), (3, 3)):
+        loaded.clear()
+        s = DriveSession.get_or_create(SessionConfig(model_path=str(model_dir), num_threads=asked))
+        try:
+            calls = []
+            for task in ("describe", "plan", "answer", "imagine"):
+                monkeypatch.setattr(s.model, task, recording(getattr(s.model, task), calls))
+            key = s.observe(_image(asked), (20 + asked) * NS)
+            callers = [threading.Thread(target=s.plan, args=(key,)),
+                       threading.Thread(target=s.answer, args=("Is there a car ahead?", key))]
+            for t in callers:
+                t.start()
+                t.join()
+            s.imagine(key, s.plan(key)[:1])
+            names = {name for name, _ in loaded + calls}
+            assert len(names) == 1 and names.pop().startswith(session_module.MODEL_THREAD)
+            assert [n for _, n in loaded + calls] == [expected] * 5  # load, describe, plan, answer, imagine
+            assert torch.get_num_threads() == before
+            second = DriveSession.get_or_create(SessionConfig(model_path=str(model_dir), num_threads=asked))
+            calls.clear()
+            s.imagine(key, s.plan(key)[:1] * 2)  # other actions: imagined afresh, here in the caller's thread
+            assert [name for name, _ in calls] == [threading.current_thread().name]
+            second.release()
+        finally:
+            s.release()
+    torch.set_num_threads(before)
