@@ -2,11 +2,22 @@
 
 A plan is (p, 3) cumulative ego-frame poses at +0.5 s ... (DESIGN.md). Each 0.5 s step the tracker
 picks one longitudinal acceleration that would reach the first waypoint's arc length in time (clipped to
-the limits, never reversing), and steers a kinematic bicycle by pure pursuit towards the first waypoint
-(the second once the first is closer than `lookahead_min`), with a steering angle and rate limit. It
-integrates at `dt` and returns the executed motion (dx, dy, dyaw) of the step in the start ego frame:
-exactly what `WorldSim.step_motion` takes. So a model's plan is never teleported: impossible plans are
-followed as far as a car could.
+the limits, never reversing), and steers by pure pursuit towards the first waypoint (the second once the
+first is closer than `lookahead_min`), with a steering angle and rate limit. It integrates at `dt` and
+returns the executed motion (dx, dy, dyaw) of the step in the start ego frame: exactly what
+`WorldSim.step_motion` takes. So a model's plan is never teleported: impossible plans are followed as far
+as a car could.
+
+The car is the world's own: highway-env moves every vehicle, the expert whose drives the model learned
+from included, as a kinematic bicycle referenced at its centre (`Vehicle.step`, highway-env 1.12): the
+centre moves along heading + slip angle beta, beta = atan(lr / L * tan(steer)), and the heading turns at
+speed * sin(beta) / lr, with the axles at lr = L / 2 from the centre (L = `Vehicle.LENGTH`, 5 m) and
+steering up to pi / 3 (`ControlledVehicle.MAX_STEERING_ANGLE`). In a turn such a car's centre slips
+sideways of its heading, and the expert's plans carry that slip: a rear-axle bicycle (no slip) followed the
+expert's own held-out plans with a heading error of 0.068 rad per 0.5 s step in the roundabout (val-v1:
+0.033 at intersections) against 0.021 (0.009) with this model. The steering rate limit, which highway-env
+does not have, is the one of the values 1-4 rad/s whose tracking of the expert's val-v1 plans was closest
+(`max_steer_rate`).
 """
 
 from __future__ import annotations
@@ -18,14 +29,18 @@ import numpy as np
 
 from doe_ros.model.pose import steps_to_poses
 
+MAX_SIN_SLIP = 0.999  # pure pursuit asks for at most this sin(slip angle) (a circle of radius lr / 0.999)
+
 
 @dataclass(frozen=True)
 class TrackerConfig:
     """Vehicle limits and integration settings of the tracker."""
 
-    wheelbase: float = 2.7          # m, a mid-size car
-    max_steer: float = 0.6          # rad (~34 deg) at the front wheels
-    max_steer_rate: float = 0.8     # rad/s
+    length: float = 5.0             # m, highway-env's Vehicle.LENGTH: the axles sit length / 2 from the centre
+    max_steer: float = math.pi / 3  # rad at the front wheels (highway-env's ControlledVehicle.MAX_STEERING_ANGLE)
+    max_steer_rate: float = 2.0     # rad/s; following the expert's val-v1 plans (mean position / heading error
+    # per 0.5 s step, roundabout): 1.0 -> 0.113 m / 0.023 rad, 1.5 -> 0.105 / 0.021, 2.0 -> 0.099 / 0.021,
+    # 3.0 -> 0.100 / 0.022, 4.0 -> 0.100 / 0.022; on the highway the error grows with the rate (0.013 -> 0.025 m)
     max_accel: float = 3.0          # m/s^2
     max_decel: float = 6.0          # m/s^2 (braking)
     max_speed: float = 40.0         # m/s
@@ -90,12 +105,15 @@ class PlanTracker:
         v, delta = v0, self.steer
         path = [(0.0, 0.0, 0.0)]
         max_abs_steer, max_rate = abs(delta), 0.0
+        lr = 0.5 * cfg.length  # centre to either axle
         for _ in range(n):
-            aim = self._aim(plan, x, y, yaw)
+            course = yaw + slip_angle(delta)  # the direction the centre moves in
+            aim = self._aim(plan, x, y, course)
             if aim is not None:
+                # the centre's path through the target, tangent to its course: curvature = sin(beta) / lr
                 lx, ly = aim
-                curvature = 2.0 * ly / (lx * lx + ly * ly)
-                wanted = math.atan(cfg.wheelbase * curvature)
+                sin_beta = float(np.clip(2.0 * ly / (lx * lx + ly * ly) * lr, -MAX_SIN_SLIP, MAX_SIN_SLIP))
+                wanted = math.atan(2.0 * math.tan(math.asin(sin_beta)))  # inverse of slip_angle
             else:
                 wanted = 0.0
             wanted = float(np.clip(wanted, -cfg.max_steer, cfg.max_steer))
@@ -105,25 +123,34 @@ class PlanTracker:
             max_abs_steer = max(max_abs_steer, abs(delta))
             v_next = float(np.clip(v + accel * cfg.dt, 0.0, cfg.max_speed))
             v_mid = 0.5 * (v + v_next)  # trapezoid: exact distance under constant acceleration
-            yaw_mid = yaw + 0.5 * v_mid / cfg.wheelbase * math.tan(delta) * cfg.dt
-            x += v_mid * math.cos(yaw_mid) * cfg.dt
-            y += v_mid * math.sin(yaw_mid) * cfg.dt
-            yaw += v_mid / cfg.wheelbase * math.tan(delta) * cfg.dt
+            beta = slip_angle(delta)
+            yaw_rate = v_mid * math.sin(beta) / lr
+            course_mid = yaw + 0.5 * yaw_rate * cfg.dt + beta
+            x += v_mid * math.cos(course_mid) * cfg.dt
+            y += v_mid * math.sin(course_mid) * cfg.dt
+            yaw += yaw_rate * cfg.dt
             v = v_next
             path.append((x, y, yaw))
         self.speed, self.steer = v, delta
         return TrackStep(motion=np.array([x, y, yaw]), speed=v, accel=(v - v0) / cfg.step_s, steer=delta,
                          max_abs_steer=max_abs_steer, max_steer_rate=max_rate, path=np.array(path))
 
-    def _aim(self, plan: np.ndarray, x: float, y: float, yaw: float) -> tuple[float, float] | None:
-        """The pursuit target in the current vehicle frame: the first waypoint ahead beyond lookahead_min."""
-        c, s = math.cos(yaw), math.sin(yaw)
+    def _aim(self, plan: np.ndarray, x: float, y: float, course: float) -> tuple[float, float] | None:
+        """The pursuit target in the frame of the centre's motion (x along `course`): the first waypoint ahead
+        beyond lookahead_min."""
+        c, s = math.cos(course), math.sin(course)
         for px, py in plan[:, :2]:
             dx, dy = px - x, py - y
             lx, ly = c * dx + s * dy, -s * dx + c * dy
             if lx > 0 and math.hypot(lx, ly) >= self.config.lookahead_min:
                 return lx, ly
         return None
+
+
+def slip_angle(steer: float) -> float:
+    """The angle between a centre-referenced bicycle's heading and its centre's motion (axles at +-L / 2:
+    tan(beta) = lr / L * tan(steer) with lr / L = 1 / 2)."""
+    return math.atan(0.5 * math.tan(steer))
 
 
 def constant_velocity_plan(motion: np.ndarray, steps: int) -> np.ndarray:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from doe_ros.eval.tracking import PlanTracker, TrackerConfig, arc_length, constant_velocity_plan
+from doe_ros.eval.tracking import PlanTracker, TrackerConfig, arc_length, constant_velocity_plan, slip_angle
 from doe_ros.world.geometry import compose_pose, relative_pose
 
 
@@ -62,8 +62,9 @@ def test_limits_hold_for_an_impossible_plan():
         assert step.max_abs_steer <= cfg.max_steer + 1e-9
         assert step.max_steer_rate <= cfg.max_steer_rate + 1e-9
         assert 0.0 <= step.speed <= cfg.max_speed
-        # A kinematic bicycle cannot slide sideways more than its turning allows.
-        assert abs(step.motion[2]) <= step.speed / cfg.wheelbase * math.tan(cfg.max_steer) * cfg.step_s + 0.5
+        # A kinematic bicycle cannot turn faster than its steering allows.
+        max_yaw_rate = max(10.0, step.speed) * math.sin(slip_angle(cfg.max_steer)) / (0.5 * cfg.length)
+        assert abs(step.motion[2]) <= max_yaw_rate * cfg.step_s + 1e-9
 
 
 def test_waypoint_behind_brakes_to_a_stop_without_reversing():
@@ -83,3 +84,27 @@ def test_arc_length_and_constant_velocity_plan():
     assert plan.shape == (3, 3)
     np.testing.assert_allclose(plan[:, 2], [0.1, 0.2, 0.3])
     np.testing.assert_allclose(plan[1, :2], [4.0 + 4.0 * math.cos(0.1), 4.0 * math.sin(0.1)])
+
+
+def test_the_expert_s_own_roundabout_drive_is_followed_with_its_slip():
+    """The world moves its cars (the expert included) as centre-referenced bicycles that slip sideways in a
+    turn; tracking the expert's own plans must reproduce its heading, not only its path (a rear-axle model
+    turned 0.07 rad a step away from the expert's heading here)."""
+    from doe_ros.world.episode import _run_expert
+    from doe_ros.world.sim import WorldSim
+
+    sim = WorldSim("roundabout", {"frames": 40})
+    try:
+        states = _run_expert(sim, 7, 40)
+    finally:
+        sim.close()
+    poses = [s.ego_pose for s in states]
+    tracker = PlanTracker(speed=states[0].ego_speed)
+    position, heading = [], []
+    for k in range(len(poses) - 6):
+        plan = np.array([relative_pose(poses[k], poses[k + j]) for j in range(1, 7)])
+        motion = tracker.step(plan).motion
+        position.append(float(np.hypot(*(motion[:2] - plan[0, :2]))))
+        heading.append(abs(math.remainder(motion[2] - plan[0, 2], 2 * math.pi)))
+    assert len(heading) >= 30 and max(np.abs(np.diff([p[2] for p in poses]))) > 0.1  # it does turn
+    assert np.mean(heading) < 0.03 and np.mean(position) < 0.15, (np.mean(heading), np.mean(position))
