@@ -237,7 +237,7 @@ def _work(indices: list[int]) -> list[dict]:
             if model is not None:
                 frames = model_frames(window)
                 item["description"] = model.describe(frames)
-                item["action_text"] = model.answer(frames, model.config.prompts.action)
+                item["action_text"] = model.action_text(frames)  # the one a reasoned plan follows
                 item["answers"] = [model.answer(frames, q.question) for q in _qa_subset(sample, cfg.qa_per_sample)]
         else:
             item = _video_item(source, model, window, i)

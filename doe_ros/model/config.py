@@ -51,8 +51,12 @@ class SamplingConfig:
 
     describe_temperature: float = 0.3
     describe_top_k: int = 3
-    answer_temperature: float = 0.5   # QA and action-in-words
+    answer_temperature: float = 0.5   # answers to questions
     answer_top_k: int = 5
+    # the action in words before a reasoned plan: Doe-1 samples it like an answer; a config.json without
+    # these keys (written before they existed) takes the answer's values
+    action_temperature: float = 0.5
+    action_top_k: int = 5
     image_temperature: float = 0.5
     image_top_k: int = 200
     cfg_scale: float = 3.0            # Lumina-mGPT's default guidance; 1.0 skips the unconditional branch
@@ -73,7 +77,11 @@ class SamplingConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SamplingConfig:
-        """Inverse of `to_dict`."""
+        """Inverse of `to_dict`; the action's settings default to the answer's when absent (older files)."""
+        d = dict(d)
+        for name in ("temperature", "top_k"):
+            if f"answer_{name}" in d:
+                d.setdefault(f"action_{name}", d[f"answer_{name}"])
         return from_known(cls, d, "sampling")
 
 
@@ -172,7 +180,9 @@ class DoeConfig:
             # plans decode each bin as the mean of its 30% nucleus: chosen on the validation split val-v1
             # (L2 at 3 s 1.74 m; the argmax 1.89 m, a 90% nucleus 2.69 m: its far tail of low speeds pulled
             # plans short), see MODEL.md "Decoding of plan values"
-            sampling=SamplingConfig(image_top_k=64, plan_value_mean=True, plan_top_p=0.3),
+            # answers are greedy (chosen on val-v1: answers BLEU-4 0.407 vs 0.322 sampled at 0.5); the action in
+            # words stays sampled at 0.5, as the reasoned plan that follows a greedy one was worse (MODEL.md)
+            sampling=SamplingConfig(image_top_k=64, plan_value_mean=True, plan_top_p=0.3, answer_temperature=0.0),
         )
 
     @classmethod

@@ -23,7 +23,7 @@ import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -308,33 +308,27 @@ class DoeWorldModel:
     # ------------------------------------------------------------------ public tasks
     def describe(self, frames: Sequence[Frame]) -> str:
         """Perception: a description of the latest frame (cached per frame)."""
-        with self._lock:
-            stats = self._begin("describe")
-            entry = self._sync(frames, stats)
-            t0 = time.perf_counter()
-            with self._scratch(after_image=True):
-                ids = self._description(entry, stats)
-            stats.task_ms = _ms(t0)
-            self._end(stats)
-            return self._text(ids)
+        return self._text_task("describe", frames, self._description)
 
     def answer(self, frames: Sequence[Frame], question: str) -> str:
         """Visual QA about the latest frame (after its description, as in Doe-1's QA turns)."""
         if not isinstance(question, str) or not question.strip():
             raise ValueError(f"question: expected a non-empty str, got {question!r}")
-        with self._lock:
-            stats = self._begin("answer")
-            entry = self._sync(frames, stats)
-            t0 = time.perf_counter()
-            with self._scratch(after_image=True):
-                self._description(entry, stats)
-                logits = self._feed_task(self.builder.encode_text(question.strip()) + [self.layout.sep], stats)
-                s = self.config.sampling
-                ids = self._generate_text(logits, SampleSpec(s.answer_temperature, s.answer_top_k),
-                                          entry, "answer:" + question.strip(), stats)
-            stats.task_ms = _ms(t0)
-            self._end(stats)
-            return self._text(ids)
+        question = question.strip()
+
+        def qa_turn(entry: FrameEntry, stats: CallStats) -> list[int]:
+            self._description(entry, stats)
+            logits = self._feed_task(self.builder.encode_text(question) + [self.layout.sep], stats)
+            s = self.config.sampling
+            return self._generate_text(logits, SampleSpec(s.answer_temperature, s.answer_top_k), entry,
+                                       "answer:" + question, stats)
+
+        return self._text_task("answer", frames, qa_turn)
+
+    def action_text(self, frames: Sequence[Frame]) -> str:
+        """The action in words for the latest frame (after its description), exactly as a reasoned plan
+        generates and then follows it (`sampling.action_*`, the same random stream); kept for that plan."""
+        return self._text_task("action", frames, self._action)
 
     def plan(self, frames: Sequence[Frame], reason: bool = True) -> np.ndarray:
         """Planning: (p, 3) cumulative poses (x, y, yaw) at +0.5 s .. +p*0.5 s in the latest ego frame.
@@ -606,6 +600,33 @@ class DoeWorldModel:
         entry.description_ids = ids
         return ids
 
+    def _text_task(self, task: str, frames: Sequence[Frame],
+                   turn: Callable[[FrameEntry, CallStats], list[int]]) -> str:
+        """A text task at the tip of the live context brought to `frames`: `turn(entry, stats)` feeds and
+        generates after the image (truncated after); returns the text it generated."""
+        with self._lock:
+            stats = self._begin(task)
+            entry = self._sync(frames, stats)
+            t0 = time.perf_counter()
+            with self._scratch(after_image=True):
+                ids = turn(entry, stats)
+            stats.task_ms = _ms(t0)
+            self._end(stats)
+            return self._text(ids)
+
+    def _action(self, entry: FrameEntry, stats: CallStats) -> list[int]:
+        """Feed the description and the action turn at the tip: the cached action in words, or a newly generated one."""
+        self._description(entry, stats)
+        prompt = self.builder.prompt_ids(self.config.prompts.action)
+        if entry.action_ids is not None:
+            self._feed_task(prompt + entry.action_ids, stats)
+            return entry.action_ids
+        logits = self._feed_task(prompt, stats)
+        s = self.config.sampling
+        entry.action_ids = self._generate_text(logits, SampleSpec(s.action_temperature, s.action_top_k), entry,
+                                               "action", stats)
+        return entry.action_ids
+
     def _generate_text(self, logits: torch.Tensor, spec: SampleSpec, entry: FrameEntry, turn: str,
                        stats: CallStats) -> list[int]:
         """One text turn at the cache tip (its SEP fed), drafted from the turn's last DRAFT_TEXTS texts when
@@ -631,15 +652,7 @@ class DoeWorldModel:
         cache = self.stream.cache
         with self._scratch(after_image=reason):  # the description follows the image
             if reason:
-                self._description(entry, stats)
-                prompt = self.builder.prompt_ids(self.config.prompts.action)
-                if entry.action_ids is not None:
-                    self._feed_task(prompt + entry.action_ids, stats)
-                else:
-                    logits = self._feed_task(prompt, stats)
-                    s = self.config.sampling
-                    entry.action_ids = self._generate_text(logits, SampleSpec(s.answer_temperature, s.answer_top_k),
-                                                           entry, "action", stats)
+                self._action(entry, stats)
             values = self._plan_block(stats)
         if reason or entry.first_wp is None:  # a reasoned plan, when there is one, is the executed motion
             entry.first_wp = values[0].copy()

@@ -107,6 +107,11 @@ SAMPLING_FIELDS: dict[str, list[tuple[str, str, tuple[float, float] | None, str]
         ("temperature", "answer_temperature", (0.0, 2.0), "sampling temperature of answers (0 = greedy)"),
         ("top_k", "answer_top_k", (0, MAX_TOP_K), "top-k of answer tokens (0 = whole vocabulary)"),
     ],
+    "action": [
+        ("temperature", "action_temperature", (0.0, 2.0), "sampling temperature of the action in words before a "
+         "reasoned plan (0 = greedy)"),
+        ("top_k", "action_top_k", (0, MAX_TOP_K), "top-k of the action's tokens (0 = whole vocabulary)"),
+    ],
     "image": [
         ("temperature", "image_temperature", (0.0, 2.0), "sampling temperature of imagined image tokens (0 = greedy)"),
         ("top_k", "image_top_k", (0, MAX_TOP_K), "top-k of image tokens (0 = whole codebook)"),

@@ -20,7 +20,7 @@ from doe_ros.ros.convert import plan_markers, plan_to_path, time_to_ns
 class PlannerNode(CameraNode):
     """Plans the next waypoints for each camera frame (reusing the frame's description when known)."""
 
-    SAMPLING = ("text", "plan")
+    SAMPLING = ("text", "action", "plan")
 
     def __init__(self, **kwargs: Any):
         super().__init__("planner", params.PLANNER, **kwargs)

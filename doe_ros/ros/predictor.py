@@ -21,7 +21,7 @@ from doe_ros.ros.image_conv import rgb_to_image
 class PredictorNode(CameraNode):
     """Imagines the next camera frames of the ego's planned future."""
 
-    SAMPLING = ("text", "image")
+    SAMPLING = ("text", "action", "image")
 
     def __init__(self, **kwargs: Any):
         super().__init__("predictor", params.PREDICTOR, **kwargs)

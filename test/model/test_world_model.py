@@ -423,3 +423,38 @@ def test_sampling_streams_are_per_frame_and_task(model):
     assert torch.equal(draws(1_000, "describe"), draws(1_000, "describe"))  # same inputs, same samples
     assert not torch.equal(draws(1_000, "describe"), draws(500_001_000, "describe"))  # frames independent
     assert not torch.equal(draws(1_000, "describe"), draws(1_000, "action"))
+
+
+def test_the_action_in_words_samples_with_its_own_settings(model):
+    """action.* decodes the action before a reasoned plan, answer.* the answers: one does not reach the other; a
+    config.json from before the split (no action keys) decodes the action with its answer settings, as then."""
+    from doe_ros.model.config import SamplingConfig
+
+    old = SamplingConfig.from_dict({"answer_temperature": 0.2, "answer_top_k": 3})
+    assert (old.action_temperature, old.action_top_k) == (0.2, 3)
+    assert SamplingConfig.from_dict({"answer_temperature": 0.2, "action_temperature": 0.7}).action_temperature == 0.7
+    frames = make_frames(3, seed=5)
+    base = model.config
+
+    def action_ids(**sampling) -> list[int]:
+        model.config = base.with_changes(sampling=replace(base.sampling, max_text_tokens=12, **sampling))
+        model.reset()
+        model.plan(frames)
+        return list(model.stream.frames[-1].action_ids)
+
+    try:
+        greedy = action_ids(action_temperature=0.0, answer_temperature=0.0)
+        assert action_ids(action_temperature=0.0, answer_temperature=2.0, answer_top_k=0) == greedy
+        assert action_ids(action_temperature=2.0, action_top_k=0, answer_temperature=0.0) != greedy
+        # `action_text` (what the evaluation scores) is the very text a reasoned plan follows, in either order
+        model.config = base.with_changes(sampling=replace(base.sampling, max_text_tokens=12))
+        model.reset()
+        text = model.action_text(frames)
+        model.plan(frames)
+        assert model._text(model.stream.frames[-1].action_ids) == text and model.last_stats.task == "plan"
+        model.reset()
+        model.plan(frames)
+        assert model.action_text(frames) == text
+    finally:
+        model.config = base
+        model.reset()
