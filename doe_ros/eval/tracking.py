@@ -14,8 +14,8 @@ centre moves along heading + slip angle beta, beta = atan(lr / L * tan(steer)), 
 speed * sin(beta) / lr, with the axles at lr = L / 2 from the centre (L = `Vehicle.LENGTH`, 5 m) and
 steering up to pi / 3 (`ControlledVehicle.MAX_STEERING_ANGLE`). In a turn such a car's centre slips
 sideways of its heading, and the expert's plans carry that slip: a rear-axle bicycle (no slip) followed the
-expert's own held-out plans with a heading error of 0.068 rad per 0.5 s step in the roundabout (val-v1:
-0.033 at intersections) against 0.021 (0.009) with this model. The steering rate limit, which highway-env
+expert's own val-v1 plans with a heading error of 0.068 rad per 0.5 s step in the roundabout (0.033 at
+intersections) against 0.021 (0.009) with this model. The steering rate limit, which highway-env
 does not have, is the one of the values 1-4 rad/s whose tracking of the expert's val-v1 plans was closest
 (`max_steer_rate`).
 """
