@@ -242,10 +242,11 @@ class DriveSession:
         self.config = config
         self._users = 0
         self.model_path = resolve_model_path(config.model_path)
-        # Every model call runs on this one thread, the load included (see `run`).
+        # Every model call runs on this one thread, the load included (see `run`); its ident is set when the
+        # thread starts (the executor starts it on the first submit)
+        self._model_ident: int | None = None
         self._model_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix=MODEL_THREAD,
                                                 initializer=self._mark_model_thread)
-        self._model_ident: int | None = None
         try:
             self.model = self.run(load_model, self.model_path, config.device, config.dtype, config.prefill_dtype,
                                   config.decode_weights)
