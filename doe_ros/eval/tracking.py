@@ -29,6 +29,7 @@ import numpy as np
 
 from doe_ros.model.pose import steps_to_poses
 
+LR_OVER_LENGTH = 0.5  # highway-env's bicycle: centre to rear axle over the wheelbase (LENGTH / 2 over LENGTH)
 MAX_SIN_SLIP = 0.999  # pure pursuit asks for at most this sin(slip angle) (a circle of radius lr / 0.999)
 
 
@@ -105,7 +106,7 @@ class PlanTracker:
         v, delta = v0, self.steer
         path = [(0.0, 0.0, 0.0)]
         max_abs_steer, max_rate = abs(delta), 0.0
-        lr = 0.5 * cfg.length  # centre to either axle
+        lr = LR_OVER_LENGTH * cfg.length  # centre to either axle
         for _ in range(n):
             course = yaw + slip_angle(delta)  # the direction the centre moves in
             aim = self._aim(plan, x, y, course)
@@ -113,7 +114,7 @@ class PlanTracker:
                 # the centre's path through the target, tangent to its course: curvature = sin(beta) / lr
                 lx, ly = aim
                 sin_beta = float(np.clip(2.0 * ly / (lx * lx + ly * ly) * lr, -MAX_SIN_SLIP, MAX_SIN_SLIP))
-                wanted = math.atan(2.0 * math.tan(math.asin(sin_beta)))  # inverse of slip_angle
+                wanted = steer_for_slip(math.asin(sin_beta))
             else:
                 wanted = 0.0
             wanted = float(np.clip(wanted, -cfg.max_steer, cfg.max_steer))
@@ -150,7 +151,12 @@ class PlanTracker:
 def slip_angle(steer: float) -> float:
     """The angle between a centre-referenced bicycle's heading and its centre's motion (axles at +-L / 2:
     tan(beta) = lr / L * tan(steer) with lr / L = 1 / 2)."""
-    return math.atan(0.5 * math.tan(steer))
+    return math.atan(LR_OVER_LENGTH * math.tan(steer))
+
+
+def steer_for_slip(beta: float) -> float:
+    """The steering angle that gives slip angle `beta` (the inverse of `slip_angle`)."""
+    return math.atan(math.tan(beta) / LR_OVER_LENGTH)
 
 
 def constant_velocity_plan(motion: np.ndarray, steps: int) -> np.ndarray:
