@@ -180,9 +180,11 @@ class DoeConfig:
             # plans decode each bin as the mean of its 30% nucleus: chosen on the validation split val-v1
             # (L2 at 3 s 1.74 m; the argmax 1.89 m, a 90% nucleus 2.69 m: its far tail of low speeds pulled
             # plans short), see MODEL.md "Decoding of plan values"
-            # answers are greedy (chosen on val-v1: answers BLEU-4 0.407 vs 0.322 sampled at 0.5); the action in
-            # words stays sampled at 0.5, as the reasoned plan that follows a greedy one was worse (MODEL.md)
-            sampling=SamplingConfig(image_top_k=64, plan_value_mean=True, plan_top_p=0.3, answer_temperature=0.0),
+            # answers and the action in words are greedy, descriptions sampled at 0.3 (Doe-1's), chosen on val-v1:
+            # greedy answers BLEU-4 0.407 vs 0.322 sampled at 0.5; a greedy action 63.5 vs 62.3% right and the
+            # reasoned plan after it L2 3 s 2.02 vs 2.08 m; greedy descriptions made that plan worse (MODEL.md)
+            sampling=SamplingConfig(image_top_k=64, plan_value_mean=True, plan_top_p=0.3, answer_temperature=0.0,
+                                    action_temperature=0.0),
         )
 
     @classmethod
