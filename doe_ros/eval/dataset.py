@@ -46,6 +46,7 @@ VIDEO_REFERENCES = (("", "model", VIDEO_METRICS), ("copy_last_", "copy_last_fram
                     ("tokenizer_", "tokenizer", ("psnr", "ssim")))
 DESCRIPTION_FACTS = ("lane_index", "lane_count", "lead_present", "lead_distance", "lead_rel_speed")
 ACTION_FACTS = ("action",)      # stated by the action-in-words turn that follows the description
+CONFUSION_FACTS = ("action", "lane_count")  # exact-match facts whose confusion table the vqa report shows
 CHUNKS_PER_WORKER = 4           # work items per worker: a balanced pool without losing context reuse
 RANDOM_MODELS = {"random": "builtin", "random-builtin": "builtin", "random-tiny": "tiny"}
 RANDOM_SEED = 0
@@ -372,7 +373,7 @@ def _score_planning(source: SampleSource, results: list[dict], cfg: EvalConfig) 
 
 
 def _score_vqa(source: SampleSource, results: list[dict], cfg: EvalConfig) -> dict:
-    from doe_ros.eval.metrics import caption_scores, counterfactual_scores, fact_accuracy
+    from doe_ros.eval.metrics import caption_scores, counterfactual_scores, fact_accuracy, fact_confusion
     from doe_ros.eval.metrics.facts import DEFAULT_FACTS, FactSpec
     from doe_ros.world.narrator import parse_facts
 
@@ -397,6 +398,9 @@ def _score_vqa(source: SampleSource, results: list[dict], cfg: EvalConfig) -> di
             facts.update({k: v for k, v in parse_facts(r.get("action_text", "")).items() if k in ACTION_FACTS})
             stated.append(facts)
         out["facts"] = fact_accuracy(stated, truth, specs)
+        # which actions the model takes for which: what a fact's accuracy alone does not tell
+        out["facts"]["confusion"] = {k: fact_confusion(stated, truth, k) for k in CONFUSION_FACTS
+                                     if any(t.get(k) is not None for t in truth)}
     else:
         out["reasons"]["facts"] = "the data's facts hold none of " + ", ".join(keys)
     answers, answer_refs, cf_pred, cf_ref = {}, {}, {}, {}
@@ -503,6 +507,10 @@ def write_report(metrics: dict, out: Path) -> Path:
             rep.heading("fact accuracy", 3)
             rep.table(["fact", "accuracy", "compared"],
                       [[k, v["accuracy"], v["compared"]] for k, v in metrics["facts"]["per_fact"].items()])
+            for key, conf in (metrics["facts"].get("confusion") or {}).items():
+                rep.heading(f"{key}: true (rows) vs stated (columns)", 3)
+                rep.table([key, *conf["labels"]],
+                          [[t, *(row.get(label, 0) for label in conf["labels"])] for t, row in conf["counts"].items()])
         if metrics.get("counterfactual"):
             cf = metrics["counterfactual"]
             rep.heading(cf["label"], 3)

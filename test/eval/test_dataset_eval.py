@@ -41,7 +41,8 @@ def accelerating_episode(episode_id: str, seed: int, scenario: str = "highway") 
                           future=np.column_stack([5.0 + 10 * np.arange(1, STEPS + 1), np.full(STEPS, 30.0),
                                                   np.zeros(STEPS)])),),
             description=f"The ego lane ahead is empty. Frame {i}.",
-            facts={"lane_index": 1, "lead_present": False, "lead_distance": None, "lead_rel_speed": None},
+            facts={"lane_index": 1, "lead_present": False, "lead_distance": None, "lead_rel_speed": None,
+                   "action": "speed_up"},
             scenario=scenario, episode_id=episode_id, frame_index=i,
         ))
     meta = EpisodeMeta(episode_id=episode_id, scenario=scenario, source="test")
@@ -134,4 +135,10 @@ def test_video_and_vqa_tasks_through_the_cli(shards, tmp_path, capsys):
     vqa = json.loads((out / "metrics.json").read_text())
     assert vqa["descriptions"]["ROUGE-L"] is not None
     assert vqa["facts"]["per_fact"]["lane_index"]["compared"] == 3
+    # the action's confusion table holds every scored sample once, in the row of its true action; the data
+    # has no lane counts, so no table for them
+    conf = vqa["facts"]["confusion"]
+    assert list(conf["action"]["counts"]) == ["speed_up"] and "lane_count" not in conf
+    assert sum(conf["action"]["counts"]["speed_up"].values()) == 3
+    assert "action: true (rows) vs stated (columns)" in (out / "report.md").read_text()
     assert vqa["answers"] is None and "answers" in vqa["reasons"]  # these samples carry no QA pairs

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from doe_ros.eval.metrics.facts import FactSpec, fact_accuracy
+from doe_ros.eval.metrics.facts import NOT_STATED, FactSpec, fact_accuracy, fact_confusion
 
 
 def test_fact_accuracy_by_hand():
@@ -37,3 +37,16 @@ def test_custom_specs_and_edge_cases():
     assert fact_accuracy([{"gap": "far"}], [{"gap": 10.0}], specs=[FactSpec("gap", 2.0)])["overall"] == 0.0
     with pytest.raises(ValueError):
         fact_accuracy([{}], [])
+
+
+def test_fact_confusion_by_hand():
+    truth = [{"action": "keep"}, {"action": "keep"}, {"action": "stop"}, {"action": None}, {"action": "left"}]
+    predicted = [{"action": "keep"}, {"action": "stop"}, {"action": "stop"}, {"action": "keep"}, {}]
+    conf = fact_confusion(predicted, truth, "action")
+    # the sample without a GT action is not counted; the one stating none goes to the last column
+    assert conf["counts"] == {"keep": {"keep": 1, "stop": 1}, "left": {NOT_STATED: 1}, "stop": {"stop": 1}}
+    assert conf["labels"] == ["keep", "left", "stop", NOT_STATED]
+    assert list(conf["counts"]) == ["keep", "left", "stop"]
+    assert fact_confusion([{"n": 3}], [{"n": 4}], "n") == {"labels": ["3", "4"], "counts": {"4": {"3": 1}}}
+    with pytest.raises(ValueError):
+        fact_confusion([{}], [], "action")

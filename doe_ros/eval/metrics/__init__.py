@@ -2,7 +2,7 @@
 
 from doe_ros.eval.metrics.captions import caption_scores
 from doe_ros.eval.metrics.counterfactual import counterfactual_scores, extract_categories
-from doe_ros.eval.metrics.facts import FactSpec, fact_accuracy
+from doe_ros.eval.metrics.facts import FactSpec, fact_accuracy, fact_confusion
 from doe_ros.eval.metrics.images import (
     FeatureExtractor,
     InceptionFeatures,
@@ -26,6 +26,6 @@ from doe_ros.eval.metrics.planning import (
 __all__ = [
     "OMNIDRIVE", "STP3", "Agent", "CollisionConfig", "FactSpec", "FeatureExtractor", "InceptionFeatures",
     "PlanningAccumulator", "RandomConvFeatures", "box_collisions", "caption_scores", "counterfactual_scores",
-    "extract_categories", "fact_accuracy", "fid", "fid_from_features", "frechet_distance", "l2_errors",
+    "extract_categories", "fact_accuracy", "fact_confusion", "fid", "fid_from_features", "frechet_distance", "l2_errors",
     "psnr", "ssim",
 ]

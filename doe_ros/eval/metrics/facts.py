@@ -64,3 +64,25 @@ def fact_accuracy(predicted: Sequence[dict], truth: Sequence[dict],
         compared_total += compared
     out["overall"] = right_total / compared_total if compared_total else math.nan
     return out
+
+
+NOT_STATED = "(not stated)"  # a confusion table's column for a generated text that states no value
+
+
+def fact_confusion(predicted: Sequence[dict], truth: Sequence[dict], key: str) -> dict:
+    """How the generated values of one exact-match fact (e.g. the action) spread over its true values:
+    {"labels": every value seen, sorted, "counts": {true value: {generated value or NOT_STATED: n}}}, over
+    the samples whose GT has the fact. Values are keyed by their str() (JSON object keys)."""
+    if len(predicted) != len(truth):
+        raise ValueError(f"need one predicted dict per GT dict, got {len(predicted)} and {len(truth)}")
+    counts: dict[str, dict[str, int]] = {}
+    for pred, gt in zip(predicted, truth):
+        if gt.get(key) is None:
+            continue
+        stated = NOT_STATED if pred.get(key) is None else str(pred[key])
+        row = counts.setdefault(str(gt[key]), {})
+        row[stated] = row.get(stated, 0) + 1
+    seen = {label for row in counts.values() for label in row} | set(counts)
+    labels = sorted(seen - {NOT_STATED}) + ([NOT_STATED] if NOT_STATED in seen else [])
+    return {"labels": labels, "counts": {t: counts[t] for t in sorted(counts)}}
+
