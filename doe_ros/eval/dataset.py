@@ -11,7 +11,8 @@ with its episode history (up to the model's `history_frames`, never across episo
   across the expert's heading (signed bias, mean absolute) and, when the data holds several scenarios,
   every metric per scenario (`by_scenario`).
 - vqa: descriptions (BLEU/ROUGE-L/CIDEr-D/METEOR, fact accuracy of `narrator.parse_facts` against the
-  frame's facts, with the confusion of the stated action and lane count) and answers to the frame's QA pairs (captions; keyword AP/AR on counterfactual pairs).
+  frame's facts, with the confusion of the stated action and lane count) and answers to the frame's QA
+  pairs (captions; keyword AP/AR on counterfactual pairs).
 - video: frames imagined along the GT plan vs the episode's real frames at +0.5 s and +1.5 s (PSNR, SSIM,
   FID on an in-project random-conv extractor), beside the copy-last-frame baseline. With a model, two
   references in its own token space say where the error comes from: `tokenizer` (the real frame through

@@ -26,6 +26,6 @@ from doe_ros.eval.metrics.planning import (
 __all__ = [
     "OMNIDRIVE", "STP3", "Agent", "CollisionConfig", "FactSpec", "FeatureExtractor", "InceptionFeatures",
     "PlanningAccumulator", "RandomConvFeatures", "box_collisions", "caption_scores", "counterfactual_scores",
-    "extract_categories", "fact_accuracy", "fact_confusion", "fid", "fid_from_features", "frechet_distance", "l2_errors",
-    "psnr", "ssim",
+    "extract_categories", "fact_accuracy", "fact_confusion", "fid", "fid_from_features", "frechet_distance",
+    "l2_errors", "psnr", "ssim",
 ]

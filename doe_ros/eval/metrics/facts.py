@@ -85,4 +85,3 @@ def fact_confusion(predicted: Sequence[dict], truth: Sequence[dict], key: str) -
     seen = {label for row in counts.values() for label in row} | set(counts)
     labels = sorted(seen - {NOT_STATED}) + ([NOT_STATED] if NOT_STATED in seen else [])
     return {"labels": labels, "counts": {t: counts[t] for t in sorted(counts)}}
-
