@@ -70,6 +70,9 @@ class SamplingConfig:
     # the last answer to the same question) several tokens per forward pass: the same text
     # (decode.generate_text_drafted), fewer passes
     draft_text: bool = True
+    # plans: waypoint 1's y and yaw drafted from the last plan and checked in the masks' pass
+    # (decode.decode_plan(draft=...)): the same plan, one forward pass instead of three when the guess holds
+    draft_plan: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict for config.json."""

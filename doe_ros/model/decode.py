@@ -12,7 +12,8 @@ every emitted token into the cache, so the cache always holds the whole generate
   unconditional branch is the tokens from the last BOI onward in a cache of its own, and
   `scores = g * (cond - uncond) + uncond`; skipped when g == 1.
 - plan: `[BOA, x, y, yaw, EOA]` greedy (`decode_plan`), then mask ids + SEP in ONE forward pass whose
-  logits give waypoints 2..p (see sequence.py for the alignment).
+  logits give waypoints 2..p (see sequence.py for the alignment); with a draft of y and yaw, those go
+  into that pass too and are checked there.
 
 Unlike Doe-1's released eval loop (reference/doe1_lumina.md 1.6), the configured per-modality top-k and the
 CFG scale are really applied, and BOS is written once, at the start of a stream, never per call.
@@ -518,10 +519,18 @@ def image_block_codes(ids: list[int], layout: "VocabLayout", unit: int = 1) -> t
     return layout.ids_to_codes(grid[:, :-1])
 
 
+class _UpToX(PlanGrammar):
+    """`PlanGrammar` that stops after waypoint 1's x (a drafted plan feeds the rest itself)."""
+
+    def advance(self, token: int) -> None:
+        super().advance(token)
+        self.done = self.pos == 2
+
+
 @torch.inference_mode()
 def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor, masks: VocabMasks,
                 mask_ids: list[int], value_mean: bool = False, top_p: float = VALUE_TOP_P, prefix: Sequence[int] = (),
-                boa_fed: bool = False) -> list[int]:
+                boa_fed: bool = False, draft: Sequence[int] = ()) -> list[int]:
     """Waypoint 1 under `PlanGrammar` (after `prefix`, a plan prompt not yet fed, if given; with `boa_fed`
     the cache ends with BOA already and `logits` are the next token's, at least over the xy bins), then
     `[yaw, EOA] + mask_ids + [SEP]` in one forward pass (yaw is the last sampled token of waypoint 1).
@@ -531,25 +540,55 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
     range (BOA/EOA slots are written as anchors). Every bin is the argmax, or with `value_mean` the bin
     nearest the mean of its `top_p` nucleus (`nucleus_mean_id`). Returns 5 * p ids `[BOA x y yaw EOA] x p`;
     the cache ends up holding the whole plan block including SEP.
+
+    `draft`: guessed ids of waypoint 1's y and yaw (e.g. the last plan's): fed right after x, with the masks,
+    in the same pass, and kept when they equal the picks the model makes there; then the plan takes one pass
+    after x instead of three. A guess that misses is replaced by the pick and the rest fed again. The plan
+    is the undrafted one up to the float rounding of a longer pass.
     """
     lay = masks.layout
     spec = SampleSpec(value_mean=value_mean, top_p=top_p)
-    grammar = PlanGrammar(masks)
+    grammar = _UpToX(masks) if draft else PlanGrammar(masks)
     if boa_fed:
         grammar.advance(lay.boa)
     wp1, _ = generate(model, cache, logits, grammar, spec, feed_last=False, prefix=prefix)
     if boa_fed:
         wp1 = [lay.boa, *wp1]
-    # yaw and EOA of waypoint 1 are not in the cache yet: they go in the same pass as the masks
-    chunk = [*wp1[-2:], *mask_ids, lay.sep]
-    x = torch.tensor([chunk], dtype=torch.long, device=model.lm_head.weight.device)
     # only the bin ids are ever picked here: logits of the id range spanning both bin blocks
     xy, yaw = lay.number_ids(), lay.yaw_ids()
     bins = range(min(xy.start, yaw.start), max(xy.stop, yaw.stop))
-    out = model(x, cache, vocab=bins)[0, 1:].float()  # from EOA on: out[j] follows chunk token j + 1
-    ids = list(wp1)
     window = slice(bins.start, bins.stop)
     slot_masks = (None, masks.xy[window], masks.xy[window], masks.yaw[window], None)
+
+    def pick(scores: torch.Tensor, slot: int) -> int:
+        return bins.start + sample(scores, slot_masks[slot], spec, None)
+
+    def rest_pass(head: list[int]) -> torch.Tensor:
+        """Feed `head + [EOA] + mask_ids + [SEP]`; the logits of every head token and, from EOA on, of the
+        masks (row j follows fed token j)."""
+        x = torch.tensor([[*head, lay.eoa, *mask_ids, lay.sep]], dtype=torch.long, device=model.lm_head.weight.device)
+        return model(x, cache, vocab=bins)[0].float()
+
+    if draft:
+        x_id, (y_draft, yaw_draft) = wp1[-1], draft
+        start = cache.length
+        out = rest_pass([x_id, y_draft, yaw_draft])
+        y_id = pick(out[0], 2)
+        yaw_id = pick(out[1], 3) if y_id == y_draft else None
+        if yaw_id == yaw_draft:
+            out = out[3:]
+        elif yaw_id is not None:  # y right, yaw missed: keep x and y, feed the rest after the picked yaw
+            cache.truncate(start + 2)
+            out = rest_pass([yaw_id])[1:]
+        else:  # y missed: keep x, feed the picked y, then the rest after the yaw it leads to
+            cache.truncate(start + 1)
+            yaw_id = pick(feed(model, cache, [y_id], bins).float(), 3)
+            out = rest_pass([yaw_id])[1:]
+        wp1 = [*wp1, y_id, yaw_id, lay.eoa]
+    else:
+        # yaw and EOA of waypoint 1 are not in the cache yet: they go in the same pass as the masks
+        out = rest_pass([wp1[-2]])[1:]  # from EOA on: out[j] follows mask j - 1 (out[0]: EOA)
+    ids = list(wp1)
     for j in range(len(mask_ids)):
         slot = j % TOKENS_PER_WAYPOINT
         if slot == 0:
@@ -557,5 +596,5 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
         elif slot == TOKENS_PER_WAYPOINT - 1:
             ids.append(lay.eoa)
         else:
-            ids.append(bins.start + sample(out[j], slot_masks[slot], spec, None))
+            ids.append(pick(out[j], slot))
     return ids

@@ -231,6 +231,8 @@ class DoeWorldModel:
         # the last DRAFT_TEXTS texts (ids) of each turn ("describe", "action", "answer:" + question), oldest
         # first: where the next text of the turn looks up its drafts
         self._last_text: dict[str, list[list[int]]] = {}
+        # waypoint 1's (y, yaw) ids of the last plan per mode (reasoned or not): the next plan's draft
+        self._last_plan: dict[bool, tuple[int, int]] = {}
 
     # ------------------------------------------------------------------ construction and files
     @classmethod
@@ -653,7 +655,7 @@ class DoeWorldModel:
         with self._scratch(after_image=reason):  # the description follows the image
             if reason:
                 self._action(entry, stats)
-            values = self._plan_block(stats)
+            values = self._plan_block(stats, reason)
         if reason or entry.first_wp is None:  # a reasoned plan, when there is one, is the executed motion
             entry.first_wp = values[0].copy()
         plan = self.builder.decode_blocks(values)
@@ -663,16 +665,19 @@ class DoeWorldModel:
             entry.direct_plan = plan
         return plan
 
-    def _plan_block(self, stats: CallStats) -> np.ndarray:
+    def _plan_block(self, stats: CallStats, reason: bool) -> np.ndarray:
         """Decode one plan block at the cache tip -> (p, 3) encoded waypoints: after the held plan prefix
-        (its logits are known), else after feeding the plan prompt."""
+        (its logits are known), else after feeding the plan prompt. With `sampling.draft_plan`, waypoint 1's
+        y and yaw are drafted from the last plan of the same mode (`decode_plan(draft=...)`)."""
         st = self.stream
         held = bool(st.plan_prefix)  # at the tip (a task that feeds after the image drops it first)
         prompt = [] if held else self.builder.prompt_ids(self.config.prompts.plan)
         stats.tokens_prompt += len(prompt)
         s = self.config.sampling
+        draft = self._last_plan.get(reason, ()) if s.draft_plan else ()
         ids = decode_plan(self.transformer, st.cache, st.prefix_logits, self.masks, self.builder.mask_ids(),
-                          value_mean=s.plan_value_mean, top_p=s.plan_top_p, prefix=prompt, boa_fed=held)
+                          value_mean=s.plan_value_mean, top_p=s.plan_top_p, prefix=prompt, boa_fed=held, draft=draft)
+        self._last_plan[reason] = (ids[2], ids[3])
         stats.tokens_generated += len(ids)
         return self.action.decode_plan(ids)
 

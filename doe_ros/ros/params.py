@@ -120,6 +120,8 @@ SAMPLING_FIELDS: dict[str, list[tuple[str, str, tuple[float, float] | None, str]
     "plan": [
         ("top_p", "plan_top_p", (0.0, 1.0), "probability mass of the bins whose mean decodes each plan value, where "
          "the checkpoint decodes plans by value mean (0 = the most likely bin)"),
+        ("draft", "draft_plan", None, "guess waypoint 1's lateral step and yaw from the last plan and check them in "
+         "the future-motion masks' pass (the same plan, two passes fewer when the guess holds)"),
     ],
 }
 

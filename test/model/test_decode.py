@@ -136,6 +136,35 @@ def test_plan_after_a_prefix_equals_the_plan_after_feeding_it(model, masks):
     assert cache.length == after_fed
 
 
+def test_drafted_plan_equals_the_plain_one_and_takes_one_pass_when_the_guess_holds(model, masks):
+    act = ActionTokenizer(CFG.action, LAY)
+    mask_ids = act.mask_ids(CFG.horizon - 1)
+    prompt = [LAY.text_start + 3, LAY.text_start + 7, LAY.sep]
+
+    def run(draft, prefix=()):
+        cache, logits, _ = _context(model, 4)
+        before = passes_in_this_thread()
+        ids = decode_plan(model, cache, None if prefix else logits, masks, mask_ids, value_mean=True,
+                          prefix=prefix, draft=draft)
+        return ids, cache, passes_in_this_thread() - before
+
+    for prefix in ((), prompt):
+        plain, plain_cache, plain_passes = run((), prefix)
+        assert plain_passes == 4  # (the prompt +) BOA, x, y, then yaw + masks
+        y, yaw = plain[2], plain[3]
+        other_y = y + 1 if y + 1 < LAY.number_ids().stop else y - 1
+        other_yaw = yaw + 1 if yaw + 1 < LAY.yaw_ids().stop else yaw - 1
+        # after BOA, a right guess takes one pass; yaw missed: two; y missed: three (x + guesses + masks, y, the
+        # rest), as many as without a guess
+        for draft, passes in (((y, yaw), 1), ((y, other_yaw), 2), ((other_y, yaw), 3), ((other_y, other_yaw), 3)):
+            ids, cache, n = run(draft, prefix)
+            assert ids == plain, draft
+            assert n == 1 + passes, draft
+            assert cache.length == plain_cache.length and cache.position == plain_cache.position
+            for got, want in zip(cache.keys + cache.values, plain_cache.keys + plain_cache.values):
+                torch.testing.assert_close(got[:, :, :cache.length], want[:, :, :cache.length], atol=1e-5, rtol=1e-5)
+
+
 def test_text_stops_at_sep_and_has_no_image_or_action_ids(model, masks):
     for seed in range(3):
         cache, logits, _ = _context(model, seed)

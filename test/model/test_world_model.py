@@ -68,6 +68,38 @@ def test_tasks_return_the_contract_types(model):
         assert tuple(grid.shape) == TINY.grid and np.array_equal(model.vq.decode(grid), img)  # the frame's codes
 
 
+def test_drafted_plans_are_the_plans_of_plain_decoding():
+    """sampling.draft_plan only changes how many passes a plan takes: a stream gets the same direct and
+    reasoned plans with and without it, and a plan whose draft holds takes fewer passes."""
+
+    def run(draft: bool):
+        m = DoeWorldModel.random_init(TINY, seed=0)
+        m.config = m.config.with_changes(sampling=replace(m.config.sampling, draft_plan=draft, max_text_tokens=8))
+        frames, plans, passes = make_frames(7, seed=5, sizes=((32, 64),)), [], []
+        for i in range(2, 8):
+            window = frames[max(0, i - 3):i]
+            plans += [m.plan(window, reason=False), m.plan(window)]
+        return plans, m
+
+    plain, _ = run(False)
+    drafted, m = run(True)
+    for a, b in zip(plain, drafted):
+        np.testing.assert_allclose(a, b, atol=1e-9)
+    assert set(m._last_plan) == {False, True}
+    # the same frames planned again from a fresh context, so the draft is their own plan: it holds, and the
+    # plan takes the masks' pass only where plain decoding feeds x and y first (two passes more)
+    frames = make_frames(3, seed=5, sizes=((32, 64),))
+    m.reset()
+    plan = m.plan(frames, reason=False)
+    m.reset()
+    assert np.allclose(m.plan(frames, reason=False), plan)
+    passes_drafted = m.last_stats.passes
+    m.reset()
+    m._last_plan.clear()
+    assert np.allclose(m.plan(frames, reason=False), plan)
+    assert m.last_stats.passes == passes_drafted + 2
+
+
 def test_drafted_text_turns_give_the_texts_of_plain_decoding():
     """sampling.draft_text only changes how many passes a text takes: a stream of frames gets the same sampled
     descriptions, answers and reasoned plans with and without it; the turns remembered stay bounded."""

@@ -58,6 +58,8 @@ def test_descriptors_have_ranges_and_read_only_flags(ros, model_dir, loaded):
     assert node.get_parameter("text.temperature").value == pytest.approx(DoeConfig.tiny().sampling.describe_temperature)
     assert node.get_parameter("text.draft").value is True
     assert node.get_parameter("plan.top_p").value == pytest.approx(DoeConfig.tiny().sampling.plan_top_p)
+    assert node.get_parameter("plan.draft").value is True
+    assert _set(node, "plan.draft", False).successful and loaded.model.config.sampling.draft_plan is False
     assert _set(node, "plan.top_p", 0.5).successful and loaded.model.config.sampling.plan_top_p == 0.5
 
 
