@@ -651,7 +651,6 @@ class DoeWorldModel:
         cached = entry.plan if reason else entry.direct_plan
         if cached is not None:
             return cached
-        cache = self.stream.cache
         with self._scratch(after_image=reason):  # the description follows the image
             if reason:
                 self._action(entry, stats)
