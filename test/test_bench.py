@@ -63,11 +63,11 @@ def test_host_info_names_the_cpu_and_the_flags_that_pick_kernels(monkeypatch):
 
 
 def test_form_names_are_the_parameter_values():
-    from doe_ros.model.transformer import decode_weights_from_name, form_name, prefill_dtype_from_name
+    from doe_ros.model.transformer import QINT8, decode_weights_from_name, form_name, prefill_dtype_from_name
 
-    assert [form_name(f) for f in (None, torch.bfloat16, "int8")] == ["weights", "bfloat16", "int8"]
+    assert [form_name(f) for f in (None, torch.bfloat16, "int8", QINT8)] == ["weights", "bfloat16", "int8", "int8"]
     # the inverse of the parameter parsers
-    assert all(prefill_dtype_from_name(form_name(f)) == f for f in (None, torch.bfloat16))
+    assert all(prefill_dtype_from_name(form_name(f)) == f for f in (None, torch.bfloat16, QINT8))
     assert all(decode_weights_from_name(form_name(f)) == f for f in (None, "int8"))
 
 

@@ -72,7 +72,7 @@ class EvalConfig:
     meteor: bool = True
     device: str = "cpu"
     direct_plan: bool = False       # planning: straight from the image (the nodes' plan_reasoning:=false)
-    prefill_dtype: str = "auto"     # the nodes' prefill_dtype parameter: auto | weights (exact) | bfloat16
+    prefill_dtype: str = "auto"     # the nodes' prefill_dtype parameter: auto | weights (exact) | bfloat16 | int8
     decode_weights: str = "auto"    # the nodes' decode_weights parameter: auto | weights (exact) | int8
 
 

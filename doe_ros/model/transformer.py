@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 import threading
+import warnings
 from typing import NamedTuple, Sequence
 
 import torch
@@ -29,6 +30,10 @@ QK_NORM_SHAPES = ("heads", "single")
 PREFILL_MIN_TOKENS = 8
 BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")  # /proc/cpuinfo flags of CPUs that multiply bf16 natively
 INT8 = "int8"  # the weight form of shorter passes with decode weights int8 (DoeTransformer.set_decode_weights)
+# the weight form of multi-token passes with prefill dtype int8 (DoeTransformer.set_prefill_dtype): int8 weights
+# times int8 activations, quantized per pass: on CPUs without native bf16 (AVX2) the fastest matrix products,
+# but less exact (held-out teacher-forced loss +1-2%), so never chosen by "auto"
+QINT8 = "qint8"
 
 
 @dataclass(frozen=True)
@@ -280,6 +285,9 @@ class Fused:
             if form == INT8:
                 copies = (quantize_int8(self.weight), self.bias,
                           None if self.out_weight is None else quantize_int8(self.out_weight), self.out_bias)
+            elif form == QINT8:  # the biases go into the packed matrices
+                copies = (pack_qint8(self.weight, self.bias), None,
+                          None if self.out_weight is None else pack_qint8(self.out_weight, self.out_bias), None)
             else:
                 copies = tuple(None if t is None else t.to(form) for t in tensors)
             self._copies[form] = held = (versions, copies)
@@ -306,6 +314,33 @@ def quantize_int8(weight: torch.Tensor) -> Int8Weight:
     return Int8Weight(rows, scales)
 
 
+class PackedInt8(NamedTuple):
+    """A linear as the CPU quantized engine's packed int8 matrix (per output channel scales) and bias."""
+
+    params: torch.ScriptObject  # torch.ops.quantized.linear_prepack's result
+    reduce_range: bool  # activations in 7 bits: fbgemm's AVX2 kernels sum u8 x s8 pairs in int16
+
+
+def pack_qint8(weight: torch.Tensor, bias: torch.Tensor | None) -> PackedInt8:
+    """`weight` [out, in] rounded to int8 steps of one scale per output row, packed for
+    torch.ops.quantized.linear_dynamic, which quantizes each pass's activations (per tensor) on the fly."""
+    w = weight.detach().float().contiguous()
+    scales = (w.abs().amax(1) / 127).clamp_min(torch.finfo(torch.float32).tiny).double()
+    with warnings.catch_warnings():
+        # torch 2.13 deprecates quantized tensors; qint8_available() turns the form off once they are gone
+        warnings.filterwarnings("ignore", message=".*quantized tensor creation functions.*")
+        q = torch.quantize_per_channel(w, scales, torch.zeros_like(scales, dtype=torch.long), 0, torch.qint8)
+    params = torch.ops.quantized.linear_prepack(q, None if bias is None else bias.detach().float())
+    return PackedInt8(params, torch.backends.quantized.engine in ("fbgemm", "x86"))
+
+
+def qint8_available() -> bool:
+    """Whether this torch has a CPU quantized engine with the dynamic int8 linear (fbgemm/x86 or qnnpack)."""
+    return (hasattr(torch, "quantize_per_channel") and hasattr(torch.ops.quantized, "linear_dynamic")
+            and torch.backends.quantized.engine in torch.backends.quantized.supported_engines
+            and torch.backends.quantized.engine != "none")
+
+
 def int8_kernel_available() -> bool:
     """Whether this torch has the CPU int8-weight x bf16-activation matrix kernel (a private op since 2.3)."""
     return hasattr(torch.ops.aten, "_weight_int8pack_mm")
@@ -313,7 +348,8 @@ def int8_kernel_available() -> bool:
 
 def auto_prefill_dtype(device: torch.device | str, weight_dtype: torch.dtype) -> torch.dtype | None:
     """bfloat16 for fp32 weights on a CPU with native bf16 products (where it halves the prefill matmuls),
-    else None (on GPUs the weights are bf16/fp16 already; without AVX512-BF16 bf16 is emulated, slower)."""
+    else None (on GPUs the weights are bf16/fp16 already; without AVX512-BF16 bf16 is emulated, slower; QINT8
+    is faster there but costs accuracy, so it is asked for by name)."""
     if torch.device(device).type != "cpu" or weight_dtype != torch.float32:
         return None
     flags = cpu_info()["flags"]  # empty where unknown (not Linux): stay exact
@@ -342,14 +378,15 @@ def cpu_info() -> dict[str, object]:
     return info
 
 
-PREFILL_DTYPE_NAMES = ("auto", "weights", "bfloat16")  # a parameter / CLI option's values
+PREFILL_DTYPE_NAMES = ("auto", "weights", "bfloat16", "int8")  # a parameter / CLI option's values
 
 
 def prefill_dtype_from_name(name: str) -> torch.dtype | str | None:
-    """'auto' -> 'auto' (from_pretrained decides), 'weights' -> None (exact), 'bfloat16' -> torch.bfloat16."""
+    """'auto' -> 'auto' (from_pretrained decides), 'weights' -> None (exact), 'bfloat16' -> torch.bfloat16,
+    'int8' -> QINT8."""
     if name not in PREFILL_DTYPE_NAMES:
         raise ValueError(f"prefill dtype {name!r}: expected one of {', '.join(PREFILL_DTYPE_NAMES)}")
-    return {"auto": "auto", "weights": None, "bfloat16": torch.bfloat16}[name]
+    return {"auto": "auto", "weights": None, "bfloat16": torch.bfloat16, "int8": QINT8}[name]
 
 
 DECODE_WEIGHTS_NAMES = ("auto", "weights", INT8)  # a parameter / CLI option's values
@@ -365,6 +402,8 @@ def decode_weights_from_name(name: str) -> str | None:
 def form_name(form: torch.dtype | str | None) -> str:
     """A prefill dtype or decode weight form as the parameter value that selects it (the inverse of
     prefill_dtype_from_name / decode_weights_from_name): None -> 'weights', torch.bfloat16 -> 'bfloat16'."""
+    if form == QINT8:
+        return "int8"
     return "weights" if form is None else str(form).removeprefix("torch.")
 
 
@@ -378,7 +417,11 @@ def auto_decode_weights(device: torch.device | str, weight_dtype: torch.dtype) -
 
 def linear(x: torch.Tensor, weight: torch.Tensor | Int8Weight, bias: torch.Tensor | None) -> torch.Tensor:
     """F.linear computed in the weight's dtype (an Int8Weight: bf16 activations times int8 rows, fp32
-    accumulation in the kernel); the result comes back in x's dtype."""
+    accumulation in the kernel; a PackedInt8: x quantized to int8 for the pass, int32 accumulation); the result
+    comes back in x's dtype."""
+    if isinstance(weight, PackedInt8):
+        y = torch.ops.quantized.linear_dynamic(x.reshape(-1, x.shape[-1]).float(), weight.params, weight.reduce_range)
+        return y.view(*x.shape[:-1], y.shape[-1]).to(x.dtype)
     if isinstance(weight, Int8Weight):
         rows = x.reshape(-1, x.shape[-1]).to(torch.bfloat16)
         y = torch.ops.aten._weight_int8pack_mm(rows, weight.rows, weight.scales)
@@ -548,8 +591,8 @@ class DoeTransformer(nn.Module):
         self.model = DecoderStack(config)
         self.lm_head = nn.Linear(config.hidden_size, config.vocab_size, bias=False)
         self.rotary = Rotary(config.head_dim, config.rope_theta, config.max_position_embeddings)
-        # set_prefill_dtype: the dtype of the decoder's linears in passes of >= PREFILL_MIN_TOKENS tokens
-        self.prefill_dtype: torch.dtype | None = None
+        # set_prefill_dtype: the dtype (or QINT8) of the decoder's linears in passes of >= PREFILL_MIN_TOKENS tokens
+        self.prefill_dtype: torch.dtype | str | None = None
         # set_decode_weights: INT8 = the linears and the output layer of shorter passes use int8 weights
         self.decode_weights: str | None = None
         self.head: Fused | None = None  # lm_head's weight, for its int8 copy (set_decode_layout)
@@ -693,12 +736,19 @@ class DoeTransformer(nn.Module):
             if enabled else None
         return self
 
-    def set_prefill_dtype(self, dtype: torch.dtype | None) -> DoeTransformer:
+    def set_prefill_dtype(self, dtype: torch.dtype | str | None) -> DoeTransformer:
         """Run the decoder's linear layers of multi-token passes (prefill, plan mask pass) in `dtype`
-        (bfloat16), with fp32 accumulation in the kernel; norms, attention, the residual stream, the KV cache
-        and the logits keep the model's dtype. None = off. Needs the decode layout (set_decode_layout)."""
-        if dtype is not None and not dtype.is_floating_point:
-            raise ValueError(f"prefill dtype must be a floating dtype or None, got {dtype}")
+        (bfloat16), with fp32 accumulation in the kernel, or as QINT8 (CPU only: int8 weights, one scale per
+        output row, times the pass's activations quantized to int8, int32 accumulation); norms, attention, the
+        residual stream, the KV cache and the logits keep the model's dtype. None = off. Needs the decode
+        layout (set_decode_layout)."""
+        if dtype == QINT8:
+            if not qint8_available():
+                raise ValueError("prefill dtype int8 needs a CPU quantized engine (torch.backends.quantized)")
+            if self.lm_head.weight.device.type != "cpu":
+                raise ValueError(f"prefill dtype int8 runs on the CPU only, not {self.lm_head.weight.device}")
+        elif dtype is not None and not dtype.is_floating_point:
+            raise ValueError(f"prefill dtype must be a floating dtype, {QINT8!r} or None, got {dtype}")
         self.prefill_dtype = dtype
         return self
 

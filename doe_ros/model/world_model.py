@@ -255,9 +255,9 @@ class DoeWorldModel:
 
         `prefill_dtype`: the dtype of the decoder's linear layers in multi-token passes (see
         DoeTransformer.set_prefill_dtype); "auto" = bfloat16 for fp32 weights on a CPU with native bf16, None
-        = the weights' dtype everywhere (exact). `decode_weights`: "int8" = int8 weight copies in the shorter
-        passes (DoeTransformer.set_decode_weights); "auto" = int8 where the prefills run in bfloat16, None =
-        exact. Both None: the stored weights' numerics in every pass. Either also takes its parameter's names
+        = the weights' dtype everywhere (exact), "int8" = int8 weights times int8 activations. `decode_weights`:
+        "int8" = int8 weight copies in the shorter passes (DoeTransformer.set_decode_weights); "auto" = int8
+        where the prefills run in bfloat16, None = exact. Both None: the stored weights' numerics in every pass. Either also takes its parameter's names
         (PREFILL_DTYPE_NAMES, DECODE_WEIGHTS_NAMES: "weights" = None).
         """
         if isinstance(prefill_dtype, str):

@@ -337,6 +337,38 @@ def test_prefill_dtype_runs_multi_token_passes_in_bf16_and_follows_updates():
         model.set_prefill_dtype(torch.int8)
 
 
+def test_int8_prefill_runs_multi_token_passes_close_to_fp32_and_follows_updates():
+    from doe_ros.model.transformer import PREFILL_MIN_TOKENS, QINT8, qint8_available
+
+    if not qint8_available():
+        pytest.skip("torch without a CPU quantized engine")
+    model = make_model(TransformerConfig(**{**TINY.to_dict(), "attention_bias": True, "mlp_bias": True}))
+    x = ids(1, 2 * PREFILL_MIN_TOKENS)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("proj.bias"):
+                p.normal_(0.0, 0.2)  # biases start at zero; these must reach the packed matrices
+        model.set_decode_layout()
+        ref = model(x)
+        model.set_prefill_dtype(QINT8)
+        low = model(x)
+        # int8 weights times int8 activations: close to fp32, not equal; the logits stay fp32
+        assert low.dtype == torch.float32 and not torch.equal(low, ref)
+        torch.testing.assert_close(low, ref, atol=0.05, rtol=0.05)
+        short = x[:, : PREFILL_MIN_TOKENS - 1]  # a decoding pass keeps the stored weights, bit for bit
+        model.set_prefill_dtype(None)
+        exact = model(short)
+        model.set_prefill_dtype(QINT8)
+        assert torch.equal(model(short), exact)
+        # an in-place update (an optimizer step) reaches the packed copies, the biases packed with them
+        model.model.layers[1].mlp.down_proj.weight.mul_(-1.0)
+        model.model.layers[0].self_attn.v_proj.bias.add_(0.5)
+        changed = model(x)
+        model.set_prefill_dtype(None)
+        torch.testing.assert_close(changed, model(x), atol=0.05, rtol=0.05)
+        assert (changed - low).abs().max() > 0.1
+
+
 @pytest.mark.skipif(not hasattr(torch.ops.aten, "_weight_int8pack_mm"), reason="torch without the int8 kernel")
 def test_int8_decode_weights_run_short_passes_close_to_fp32_and_follow_updates():
     from doe_ros.model.transformer import INT8, PREFILL_MIN_TOKENS, quantize_int8

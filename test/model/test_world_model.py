@@ -157,7 +157,8 @@ def test_save_and_load_round_trip(model, tmp_path):
     assert {"config.json", "model.safetensors", "vq", "text"} <= {p.name for p in folder.iterdir()}
     cfg = json.loads((folder / "config.json").read_text())
     assert cfg["doe"]["plan_encoding"] == "per_step" and "transformer" in cfg
-    loaded = DoeWorldModel.from_pretrained(folder)
+    # exact numerics like random_init's (the default picks bf16 or int8 prefills by the CPU)
+    loaded = DoeWorldModel.from_pretrained(folder, prefill_dtype=None, decode_weights=None)
     assert loaded.config == model.config
     np.testing.assert_array_equal(loaded.plan(frames), plan)
     assert loaded.describe(frames) == text
