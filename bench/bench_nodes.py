@@ -316,7 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=0,
                    help="num_threads parameter: torch CPU threads of the process (0: the nodes' auto count)")
     p.add_argument("--prefill-dtype", default="auto", choices=PREFILL_DTYPE_NAMES,
-                   help="prefill_dtype parameter (auto: bf16 matmuls in prefills on a CPU with native bf16; int8: int8 matmuls)")
+                   help="prefill_dtype parameter (auto: bf16 matmuls in prefills on a CPU with native bf16, "
+                        "else int8 ones on AVX2; int8: int8 matmuls; weights: exact)")
     p.add_argument("--decode-weights", default="auto", choices=DECODE_WEIGHTS_NAMES,
                    help="decode_weights parameter (auto: int8 copies for one-token passes where prefills run in bf16)")
     p.add_argument("--fresh-frame-wait", type=float,

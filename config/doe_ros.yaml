@@ -10,7 +10,7 @@
     model_path: ""                 # "" = the built-in model (share/doe_ros/models/doe_builtin)
     device: cpu                    # cpu | cuda | cuda:N | mps
     dtype: auto                    # auto | float32 | bfloat16 | float16
-    prefill_dtype: auto            # auto (bf16 matmuls in prefills on CPUs with native bf16) | weights | bfloat16 | int8 (faster on AVX2, less exact)
+    prefill_dtype: auto            # auto (bf16 matmuls in prefills on CPUs with native bf16, else int8 on AVX2) | weights (exact) | bfloat16 | int8
     decode_weights: auto           # auto (int8 weight copies in decoding passes, < 8 tokens, where prefills run in bf16) | weights | int8
     history_frames: 5              # 1..16 frames of context (the model keeps at most its own number)
     history_period: 0.5            # s between history frames (the model's 2 Hz frame period)

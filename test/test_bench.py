@@ -58,8 +58,15 @@ def test_host_info_names_the_cpu_and_the_flags_that_pick_kernels(monkeypatch):
     monkeypatch.setattr(transformer, "cpu_info", lambda: fake)
     assert bench.host_info()["simd"] == ["avx2", "avx512_bf16"] and bench.host_info()["cpu"] == "Test CPU"
     assert transformer.auto_prefill_dtype("cpu", torch.float32) == torch.bfloat16  # native bf16: prefills in bf16
-    fake["flags"] = ["avx2"]
-    assert transformer.auto_prefill_dtype("cpu", torch.float32) is None  # emulated bf16 is slower: stay exact
+    decode = transformer.INT8 if transformer.int8_kernel_available() else None  # int8 copies with bf16 prefills
+    assert transformer.auto_decode_weights("cpu", torch.float32) == decode
+    fake["flags"] = ["avx2"]  # emulated bf16 is slower: int8 prefills where torch has the engine, exact decoding
+    expected = transformer.QINT8 if transformer.qint8_available() else None
+    assert transformer.auto_prefill_dtype("cpu", torch.float32) == expected
+    assert transformer.auto_decode_weights("cpu", torch.float32) is None
+    fake["flags"] = ["sse4_2"]  # neither: exact
+    assert transformer.auto_prefill_dtype("cpu", torch.float32) is None
+    assert transformer.auto_prefill_dtype("cpu", torch.bfloat16) is None  # low-precision weights: as stored
 
 
 def test_form_names_are_the_parameter_values():

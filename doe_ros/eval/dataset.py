@@ -574,8 +574,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "turns (the nodes' plan_reasoning:=false)")
     parser.add_argument("--device", default="cpu", help="torch device of the model")
     parser.add_argument("--prefill-dtype", default="auto", choices=PREFILL_DTYPE_NAMES,
-                        help="linear layers of multi-token passes (auto: bf16 on a CPU with native bf16; "
-                             "weights: exact)")
+                        help="linear layers of multi-token passes (auto: bf16 on a CPU with native bf16, "
+                             "else int8 on AVX2; weights: exact)")
     parser.add_argument("--decode-weights", default="auto", choices=DECODE_WEIGHTS_NAMES,
                         help="weights of one-token decoding passes (auto: int8 where prefills run in bf16; "
                              "weights: exact)")

@@ -226,7 +226,7 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
     if hf is not None:
         fns["hf"] = lambda: _hf_prefill(hf, long_prompt)
     lowp = auto_prefill_dtype(device, dtype)
-    if lowp is not None:  # what DoeWorldModel.from_pretrained turns on here: bf16 matmuls in prefills
+    if lowp is not None:  # what DoeWorldModel.from_pretrained turns on here: bf16 or int8 matmuls in prefills
         fns[f"ours_{form_name(lowp)}"] = lambda: _with_setting(ours.set_prefill_dtype, lowp, prefill_ours)
     t = _best_times(fns, bench.repeats, device)
     for name, seconds in t.items():

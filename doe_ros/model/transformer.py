@@ -31,9 +31,10 @@ PREFILL_MIN_TOKENS = 8
 BF16_CPU_FLAGS = ("avx512_bf16", "amx_bf16")  # /proc/cpuinfo flags of CPUs that multiply bf16 natively
 INT8 = "int8"  # the weight form of shorter passes with decode weights int8 (DoeTransformer.set_decode_weights)
 # the weight form of multi-token passes with prefill dtype int8 (DoeTransformer.set_prefill_dtype): int8 weights
-# times int8 activations, quantized per pass: on CPUs without native bf16 (AVX2) the fastest matrix products,
-# but less exact (held-out teacher-forced loss +1-2%), so never chosen by "auto"
+# times int8 activations, quantized per pass (the MLP's down_proj stays exact): on CPUs with AVX2 but without
+# native bf16 the fastest matrix products, and "auto" there (held-out metrics as exact fp32 within sampling noise)
 QINT8 = "qint8"
+INT8_CPU_FLAGS = ("avx2",)  # /proc/cpuinfo flags of CPUs where fbgemm's int8 products beat fp32 ones
 
 
 @dataclass(frozen=True)
@@ -256,9 +257,10 @@ class Fused:
     member is replaced (`.to()`, a new Parameter), `valid()` turns False and the caller uses the members.
     """
 
-    def __init__(self, modules: list[nn.Module], **tensors: torch.Tensor | None):
+    def __init__(self, modules: list[nn.Module], qint8_out: bool = True, **tensors: torch.Tensor | None):
         self.__dict__.update(tensors)
         self.members = modules
+        self.qint8_out = qint8_out  # False: the QINT8 form keeps out_weight exact
         # (parameter dict, name, address): checked every call, so no Module.__getattr__ in the loop
         self._slots = [(m._parameters, name, p.data_ptr()) for m in modules for name, p in m._parameters.items()
                        if p is not None]
@@ -286,8 +288,10 @@ class Fused:
                 copies = (quantize_int8(self.weight), self.bias,
                           None if self.out_weight is None else quantize_int8(self.out_weight), self.out_bias)
             elif form == QINT8:  # the biases go into the packed matrices
-                copies = (pack_qint8(self.weight, self.bias), None,
-                          None if self.out_weight is None else pack_qint8(self.out_weight, self.out_bias), None)
+                out = (self.out_weight, self.out_bias)
+                if self.qint8_out and self.out_weight is not None:
+                    out = (pack_qint8(*out), None)
+                copies = (pack_qint8(self.weight, self.bias), None, *out)
             else:
                 copies = tuple(None if t is None else t.to(form) for t in tensors)
             self._copies[form] = held = (versions, copies)
@@ -346,14 +350,16 @@ def int8_kernel_available() -> bool:
     return hasattr(torch.ops.aten, "_weight_int8pack_mm")
 
 
-def auto_prefill_dtype(device: torch.device | str, weight_dtype: torch.dtype) -> torch.dtype | None:
-    """bfloat16 for fp32 weights on a CPU with native bf16 products (where it halves the prefill matmuls),
-    else None (on GPUs the weights are bf16/fp16 already; without AVX512-BF16 bf16 is emulated, slower; QINT8
-    is faster there but costs accuracy, so it is asked for by name)."""
+def auto_prefill_dtype(device: torch.device | str, weight_dtype: torch.dtype) -> torch.dtype | str | None:
+    """For fp32 weights on a CPU: bfloat16 where it multiplies bf16 natively (it halves the prefill matmuls),
+    else QINT8 on AVX2 where torch has the int8 engine (bf16 is emulated there, slower), else None; None on
+    GPUs too (the weights are bf16/fp16 already)."""
     if torch.device(device).type != "cpu" or weight_dtype != torch.float32:
         return None
     flags = cpu_info()["flags"]  # empty where unknown (not Linux): stay exact
-    return torch.bfloat16 if any(flag in flags for flag in BF16_CPU_FLAGS) else None
+    if any(flag in flags for flag in BF16_CPU_FLAGS):
+        return torch.bfloat16
+    return QINT8 if any(flag in flags for flag in INT8_CPU_FLAGS) and qint8_available() else None
 
 
 def cpu_info() -> dict[str, object]:
@@ -410,7 +416,7 @@ def form_name(form: torch.dtype | str | None) -> str:
 def auto_decode_weights(device: torch.device | str, weight_dtype: torch.dtype) -> str | None:
     """INT8 where auto_prefill_dtype picks bf16 (fp32 weights on a CPU with native bf16 products: the int8 kernel
     takes bf16 activations) and this torch has the kernel, else None."""
-    if auto_prefill_dtype(device, weight_dtype) is None or not int8_kernel_available():
+    if auto_prefill_dtype(device, weight_dtype) != torch.bfloat16 or not int8_kernel_available():
         return None
     return INT8
 
@@ -433,10 +439,11 @@ def linear(x: torch.Tensor, weight: torch.Tensor | Int8Weight, bias: torch.Tenso
 
 
 @torch.no_grad()
-def fuse_linears(linears: list[nn.Linear], out: nn.Linear) -> Fused:
+def fuse_linears(linears: list[nn.Linear], out: nn.Linear, qint8_out: bool = True) -> Fused:
     """Linears on the same input as one input-major [in, sum(out)] weight: one matmul instead of several.
 
     `out`, the linear that follows (o_proj, down_proj), keeps its weight; holding it here spares a module call.
+    `qint8_out` False keeps it exact in the QINT8 form.
     """
     weight_t = torch.cat([lin.weight for lin in linears]).t().contiguous()
     bias = torch.cat([lin.bias for lin in linears]) if linears[0].bias is not None else None
@@ -446,7 +453,7 @@ def fuse_linears(linears: list[nn.Linear], out: nn.Linear) -> Fused:
         if bias is not None:
             lin.bias.data = bias[offset : offset + lin.out_features]
         offset += lin.out_features
-    return Fused([*linears, out], weight=weight_t.t(), bias=bias, out_weight=out.weight, out_bias=out.bias)
+    return Fused([*linears, out], qint8_out, weight=weight_t.t(), bias=bias, out_weight=out.weight, out_bias=out.bias)
 
 
 @torch.no_grad()
@@ -728,7 +735,9 @@ class DoeTransformer(nn.Module):
                 attn.fused = fuse_linears([attn.q_proj, attn.k_proj, attn.v_proj], attn.o_proj)
                 if attn.heads == attn.kv_heads:
                     attn.fused_norm = fuse_qk_norms(attn.q_norm, attn.k_norm)
-                mlp.fused = fuse_linears([mlp.gate_proj, mlp.up_proj], mlp.down_proj)
+                # down_proj's input, silu(gate) * up, is heavy-tailed: int8 with one scale per pass costs accuracy
+                # there (held-out teacher-forced CE +2.3% on descriptions), and nowhere else (+0.0%)
+                mlp.fused = fuse_linears([mlp.gate_proj, mlp.up_proj], mlp.down_proj, qint8_out=False)
         if self.lm_head.weight is not self.model.embed_tokens.weight:  # a tied table stays row-major for lookups
             w = self.lm_head.weight.data
             self.lm_head.weight.data = w.t().contiguous().t() if enabled else w.contiguous()
@@ -739,9 +748,9 @@ class DoeTransformer(nn.Module):
     def set_prefill_dtype(self, dtype: torch.dtype | str | None) -> DoeTransformer:
         """Run the decoder's linear layers of multi-token passes (prefill, plan mask pass) in `dtype`
         (bfloat16), with fp32 accumulation in the kernel, or as QINT8 (CPU only: int8 weights, one scale per
-        output row, times the pass's activations quantized to int8, int32 accumulation); norms, attention, the
-        residual stream, the KV cache and the logits keep the model's dtype. None = off. Needs the decode
-        layout (set_decode_layout)."""
+        output row, times the pass's activations quantized to int8, int32 accumulation; the MLP's down_proj stays
+        in the model's dtype); norms, attention, the residual stream, the KV cache and the logits keep the
+        model's dtype. None = off. Needs the decode layout (set_decode_layout)."""
         if dtype == QINT8:
             if not qint8_available():
                 raise ValueError("prefill dtype int8 needs a CPU quantized engine (torch.backends.quantized)")

@@ -254,8 +254,8 @@ class DoeWorldModel:
         """Our folder (config.json `doe` section) or an HF Chameleon / Lumina-mGPT / Doe-1 folder.
 
         `prefill_dtype`: the dtype of the decoder's linear layers in multi-token passes (see
-        DoeTransformer.set_prefill_dtype); "auto" = bfloat16 for fp32 weights on a CPU with native bf16, None
-        = the weights' dtype everywhere (exact), "int8" = int8 weights times int8 activations. `decode_weights`:
+        DoeTransformer.set_prefill_dtype); "auto" = for fp32 weights on a CPU, bfloat16 where it is native, else
+        "int8" on AVX2 (int8 weights times int8 activations), None elsewhere = the weights' dtype (exact). `decode_weights`:
         "int8" = int8 weight copies in the shorter passes (DoeTransformer.set_decode_weights); "auto" = int8
         where the prefills run in bfloat16, None = exact. Both None: the stored weights' numerics in every pass. Either also takes its parameter's names
         (PREFILL_DTYPE_NAMES, DECODE_WEIGHTS_NAMES: "weights" = None).

@@ -152,9 +152,9 @@ SESSION = [
     ParamSpec("model_path", "", "checkpoint folder of the world model ('' = the built-in model)", read_only=True),
     ParamSpec("device", "cpu", "torch device of the model", read_only=True, check=_device),
     ParamSpec("dtype", "auto", "model weights dtype (auto = float32 on cpu, bfloat16 on accelerators)", read_only=True, check=_dtype),
-    ParamSpec("prefill_dtype", "auto", "linear layers of multi-token passes (auto = bfloat16 for float32 weights "
-              "on a CPU with native bf16; int8 = int8 weights and activations, faster on AVX2 CPUs, less exact; "
-              "weights = the weights' dtype, exact)", read_only=True,
+    ParamSpec("prefill_dtype", "auto", "linear layers of multi-token passes (auto = for float32 weights on a CPU, "
+              "bfloat16 where it is native, else int8 on AVX2; int8 = int8 weights and activations, down_proj "
+              "exact; weights = the weights' dtype, exact)", read_only=True,
               check=_transformer_names("prefill_dtype", "PREFILL_DTYPE_NAMES")),
     ParamSpec("decode_weights", "auto", "weights of decoding passes, under 8 tokens (int8 = int8 copies, 4x fewer "
               "bytes a step; auto = int8 where prefills run in bfloat16; weights = as stored, exact)", read_only=True,

@@ -338,7 +338,7 @@ def test_prefill_dtype_runs_multi_token_passes_in_bf16_and_follows_updates():
 
 
 def test_int8_prefill_runs_multi_token_passes_close_to_fp32_and_follows_updates():
-    from doe_ros.model.transformer import PREFILL_MIN_TOKENS, QINT8, qint8_available
+    from doe_ros.model.transformer import PREFILL_MIN_TOKENS, QINT8, PackedInt8, qint8_available
 
     if not qint8_available():
         pytest.skip("torch without a CPU quantized engine")
@@ -352,6 +352,11 @@ def test_int8_prefill_runs_multi_token_passes_close_to_fp32_and_follows_updates(
         ref = model(x)
         model.set_prefill_dtype(QINT8)
         low = model(x)
+        # every linear in int8 but down_proj, whose heavy-tailed input would cost accuracy
+        layer = model.model.layers[0]
+        assert all(isinstance(w, PackedInt8) for w in layer.self_attn.fused.weights(QINT8)[::2])
+        gate_up, _, down, _ = layer.mlp.fused.weights(QINT8)
+        assert isinstance(gate_up, PackedInt8) and down is layer.mlp.down_proj.weight
         # int8 weights times int8 activations: close to fp32, not equal; the logits stay fp32
         assert low.dtype == torch.float32 and not torch.equal(low, ref)
         torch.testing.assert_close(low, ref, atol=0.05, rtol=0.05)
