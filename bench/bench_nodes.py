@@ -193,7 +193,6 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
     from rclpy.parameter import Parameter
 
     from doe_ros.model.bench import host_info
-    from doe_ros.model.transformer import form_name
     from doe_ros.ros.bringup import NODE_CLASSES, create_nodes, make_executor
 
     context = Context()
@@ -264,8 +263,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             "host": host_info(), "num_threads": int(threads), "model_threads": nodes[0].session.threads,
             "prefill_dtype": prefill_dtype, "decode_weights": decode_weights,
             # what `auto` chose on this CPU, in the parameters' names ('weights': the weights as loaded)
-            "prefill_form": form_name(model.transformer.prefill_dtype),
-            "decode_form": form_name(model.transformer.decode_weights),
+            "prefill_form": model.numerics()["prefill"], "decode_form": model.numerics()["decode"],
             "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value,
             "draft_text": model.config.sampling.draft_text, "nodes": {},
             "session": nodes[0].session.snapshot(),

@@ -204,6 +204,15 @@ def _init_worker(cfg: EvalConfig, single_thread: bool = False) -> None:
     _Worker.model, _ = load_model(cfg.model, cfg.device, cfg.prefill_dtype, cfg.decode_weights)
 
 
+def _worker_numerics() -> dict:
+    """The weight forms of this worker's model ("auto" resolved on this CPU), as the nodes' parameters name them."""
+    model = _Worker.model
+    if model is None:
+        return {}
+    forms = model.numerics()
+    return {"prefill_dtype": forms["prefill"], "decode_weights": forms["decode"]}
+
+
 def _history(source: SampleSource, index: int, history: int) -> list:
     episode = source.episode(index)
     return [source[j] for j in range(max(episode.start, index - history + 1), index + 1)]
@@ -317,7 +326,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
     bar = tqdm(total=len(indices), desc=f"eval {cfg.task}", unit="sample", disable=not progress)
     if cfg.workers == 1:
         _init_worker(cfg)
-        model_info = load_model_info(cfg)
+        model_info = {**load_model_info(cfg), **_worker_numerics()}
         for piece in pieces:
             results += _work(piece)
             bar.update(len(piece))
@@ -327,7 +336,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True) -> dict:
             for part in pool.imap(_work, pieces):
                 results += part
                 bar.update(len(part))
-        model_info = load_model_info(cfg)
+            model_info = {**load_model_info(cfg), **pool.apply(_worker_numerics)}  # every worker loads alike
     bar.close()
     seconds = time.perf_counter() - started
     results.sort(key=lambda r: r["index"])
@@ -467,7 +476,9 @@ def write_report(metrics: dict, out: Path) -> Path:
     write_json(out / "metrics.json", metrics)
     rep = MarkdownReport(out, f"doe-ros eval {metrics['task']}")
     model = metrics["model"]
-    rep.text(f"Data `{metrics['data']}`, model `{model['name']}`"
+    forms = f" (prefill_dtype {model['prefill_dtype']}, decode_weights {model['decode_weights']})" \
+        if "prefill_dtype" in model else ""
+    rep.text(f"Data `{metrics['data']}`, model `{model['name']}`{forms}"
              + (" (UNTRAINED: numbers are a floor, not a result)" if model.get("untrained") else "")
              + f", {metrics['num_evaluated']} samples in {metrics['seconds']:.1f} s.")
     if metrics["task"] == "planning":

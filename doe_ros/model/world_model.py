@@ -41,7 +41,8 @@ from doe_ros.model.pose import poses_to_steps
 from doe_ros.model.sequence import SequenceBuilder
 from doe_ros.model.text import TextTokenizer
 from doe_ros.model.transformer import (DoeTransformer, apply_rope, auto_decode_weights, auto_prefill_dtype,
-                                       decode_weights_from_name, passes_in_this_thread, prefill_dtype_from_name)
+                                       decode_weights_from_name, form_name, passes_in_this_thread,
+                                       prefill_dtype_from_name)
 from doe_ros.model.vocab import chameleon_layout
 from doe_ros.model.vq import VQGAN
 
@@ -388,6 +389,11 @@ class DoeWorldModel:
         with self._lock:
             self._end(stats)
         return images
+
+    def numerics(self) -> dict[str, str]:
+        """The weight forms in use, in the prefill_dtype / decode_weights parameters' names (what "auto" chose
+        on this machine): {"prefill": "int8", "decode": "weights"}."""
+        return {"prefill": form_name(self.transformer.prefill_dtype), "decode": form_name(self.transformer.decode_weights)}
 
     def reset(self) -> None:
         """Forget the live context (the next call encodes all its frames)."""

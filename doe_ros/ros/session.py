@@ -255,6 +255,7 @@ class DriveSession:
             raise
         self.model_name = self.model_path.name
         self.device = config.device
+        self.numerics = self.model.numerics()  # the weight forms "auto" chose here, for diagnostics and logs
         # The model keeps at most its own history_frames of context; more would be encoded for nothing.
         self.history_frames = min(config.history_frames, int(self.model.config.history_frames))
         self.plan_dt_s = float(self.model.config.step_s)

@@ -111,6 +111,8 @@ def test_planning_with_an_untrained_model_over_two_workers(shards):
     model = metrics["planning"]["model"]
     assert model["num_samples"] + model["num_skipped"] == 8
     assert np.isfinite(model["l2_avg"]) and model["l2_avg"] > 0
+    # the workers' weight forms: a random-init model runs exact whatever this CPU's "auto" would pick
+    assert (metrics["model"]["prefill_dtype"], metrics["model"]["decode_weights"]) == ("weights", "weights")
     # Sharding does not change the baseline: the same samples as a one-process run.
     single = evaluate(EvalConfig(task="planning", data=str(shards), model="none", limit=8), progress=False)
     assert metrics["planning"]["constant_velocity"] == single["planning"]["constant_velocity"]

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("rclpy", reason="rclpy (ros-jazzy-rclpy wheels) not installed")
 
@@ -22,6 +23,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
 from doe_ros.model.config import DoeConfig  # noqa: E402
+from doe_ros.model.transformer import auto_decode_weights, auto_prefill_dtype, form_name  # noqa: E402
 from doe_ros.model.world_model import DoeWorldModel  # noqa: E402
 
 TS = get_typestore(Stores.ROS2_JAZZY)
@@ -212,6 +214,9 @@ def test_bag_replay_into_inprocess_bringup_records_every_output(ros, wait_for, t
     status = col.statuses()["planner: inference"]
     assert status["level"] == b"\x00" and status["hardware_id"] == "tiny@cpu" and status["model"] == "tiny"
     assert float(status["latency p50 (ms)"]) > 0 and status["frames rejected"] == "0"
+    # the weight forms "auto" picks for fp32 weights on this CPU, as the parameters name them
+    auto = (auto_prefill_dtype("cpu", torch.float32), auto_decode_weights("cpu", torch.float32))
+    assert (status["prefill_dtype in use"], status["decode_weights in use"]) == tuple(map(form_name, auto))
 
     counts = recorder.stop()
     assert counts["/doe/plan"] == frames and counts["/doe/imagined/image"] == frames
