@@ -263,7 +263,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             "host": host_info(), "num_threads": int(threads), "model_threads": nodes[0].session.threads,
             "prefill_dtype": prefill_dtype, "decode_weights": decode_weights,
             # what `auto` chose on this CPU, in the parameters' names ('weights': the weights as loaded)
-            "prefill_form": model.numerics()["prefill"], "decode_form": model.numerics()["decode"],
+            **{f"{k}_form": v for k, v in model.numerics().items()},  # prefill_form, decode_form
             "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value,
             "draft_text": model.config.sampling.draft_text, "nodes": {},
             "session": nodes[0].session.snapshot(),

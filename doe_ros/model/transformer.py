@@ -735,8 +735,8 @@ class DoeTransformer(nn.Module):
                 attn.fused = fuse_linears([attn.q_proj, attn.k_proj, attn.v_proj], attn.o_proj)
                 if attn.heads == attn.kv_heads:
                     attn.fused_norm = fuse_qk_norms(attn.q_norm, attn.k_norm)
-                # down_proj's input, silu(gate) * up, is heavy-tailed: int8 with one scale per pass costs accuracy
-                # there (held-out teacher-forced CE +2.3% on descriptions), and nowhere else (+0.0%)
+                # down_proj's input, silu(gate) * up, is heavy-tailed: int8 with one scale per pass cost accuracy
+                # there (held-out teacher-forced CE +2.3% on descriptions); the other linears in int8 cost <= 0.1%
                 mlp.fused = fuse_linears([mlp.gate_proj, mlp.up_proj], mlp.down_proj, qint8_out=False)
         if self.lm_head.weight is not self.model.embed_tokens.weight:  # a tied table stays row-major for lookups
             w = self.lm_head.weight.data
