@@ -252,6 +252,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         elapsed = time.monotonic() - t0
         published = camera.published - published0
         camera.close()
+        forms = nodes[0].session.numerics
         report = {
             "model": nodes[0].session.model_name, "model_load_s": round(load_s, 2), "duration_s": round(elapsed, 1),
             "camera_hz": rate, "image_hw": camera.image_hw,
@@ -263,7 +264,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             "host": host_info(), "num_threads": int(threads), "model_threads": nodes[0].session.threads,
             "prefill_dtype": prefill_dtype, "decode_weights": decode_weights,
             # what `auto` chose on this CPU, in the parameters' names ('weights': the weights as loaded)
-            **{f"{k}_form": v for k, v in model.numerics().items()},  # prefill_form, decode_form
+            "prefill_form": forms["prefill_dtype"], "decode_form": forms["decode_weights"],
             "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value,
             "draft_text": model.config.sampling.draft_text, "nodes": {},
             "session": nodes[0].session.snapshot(),

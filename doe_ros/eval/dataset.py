@@ -206,11 +206,7 @@ def _init_worker(cfg: EvalConfig, single_thread: bool = False) -> None:
 
 def _worker_numerics() -> dict:
     """The weight forms of this worker's model ("auto" resolved on this CPU), as the nodes' parameters name them."""
-    model = _Worker.model
-    if model is None:
-        return {}
-    forms = model.numerics()
-    return {"prefill_dtype": forms["prefill"], "decode_weights": forms["decode"]}
+    return {} if _Worker.model is None else _Worker.model.numerics()
 
 
 def _history(source: SampleSource, index: int, history: int) -> list:

@@ -391,9 +391,10 @@ class DoeWorldModel:
         return images
 
     def numerics(self) -> dict[str, str]:
-        """The weight forms in use, in the prefill_dtype / decode_weights parameters' names (what "auto" chose
-        on this machine): {"prefill": "int8", "decode": "weights"}."""
-        return {"prefill": form_name(self.transformer.prefill_dtype), "decode": form_name(self.transformer.decode_weights)}
+        """The weight forms in use as the values of the parameters that select them (what "auto" chose on this
+        machine), e.g. {"prefill_dtype": "int8", "decode_weights": "weights"}."""
+        return {"prefill_dtype": form_name(self.transformer.prefill_dtype),
+                "decode_weights": form_name(self.transformer.decode_weights)}
 
     def reset(self) -> None:
         """Forget the live context (the next call encodes all its frames)."""

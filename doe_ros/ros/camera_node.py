@@ -174,8 +174,8 @@ class CameraNode(Node, metaclass=ABCMeta):
         self.diagnostics.add(self.TASK, self._report)
         self._worker.start()
         self.get_logger().info(
-            f"ready: model {self.session.model_name!r} on {self.session.device} (prefill_dtype "
-            f"{self.session.numerics['prefill']}, decode_weights {self.session.numerics['decode']}), camera "
+            f"ready: model {self.session.model_name!r} on {self.session.device} "
+            f"({', '.join(f'{k} {v}' for k, v in self.session.numerics.items())}), camera "
             f"{self.resolve_topic_name(image_topic)} (+{COMPRESSED_SUFFIX})"
         )
 
@@ -341,8 +341,7 @@ class CameraNode(Node, metaclass=ABCMeta):
             "last error": c["last_error"],
             "model": self.session.model_name,
             "device": self.session.device,
-            "prefill_dtype in use": self.session.numerics["prefill"],
-            "decode_weights in use": self.session.numerics["decode"],
+            **{f"{k} in use": v for k, v in self.session.numerics.items()},
             "model threads": self.session.threads,
         }
         values.update({f"session {k}": v for k, v in self.session.snapshot().items()})

@@ -159,7 +159,7 @@ def test_save_and_load_round_trip(model, tmp_path):
     assert cfg["doe"]["plan_encoding"] == "per_step" and "transformer" in cfg
     # exact numerics like random_init's (the default picks bf16 or int8 prefills by the CPU)
     loaded = DoeWorldModel.from_pretrained(folder, prefill_dtype=None, decode_weights=None)
-    assert loaded.config == model.config and loaded.numerics() == {"prefill": "weights", "decode": "weights"}
+    assert loaded.config == model.config and loaded.numerics() == {"prefill_dtype": "weights", "decode_weights": "weights"}
     np.testing.assert_array_equal(loaded.plan(frames), plan)
     assert loaded.describe(frames) == text
 
