@@ -97,6 +97,11 @@ def video_table(m: dict) -> list[str]:
         out.append(f"| {name} | {num(v[f'{key}_psnr_0.5s'])} | {num(v[f'{key}_psnr_1.5s'])} | "
                    f"{num(v[f'{key}_ssim_0.5s'], 3)} | {num(v[f'{key}_ssim_1.5s'], 3)} | "
                    + " | ".join(num(x, pct=True) for x in match) + " |")
+    tf_match, tf_nll = v.get("model_teacher_forced_code_match_0.5s"), v.get("model_teacher_forced_nll_0.5s")
+    if tf_match is not None:
+        out += ["", f"Teacher-forced (+0.5 s, each cell predicted from the real cells before it, no guidance): the "
+                f"model's likeliest code matches the real frame's at {num(tf_match, pct=True)} of cells, "
+                f"cross-entropy {num(tf_nll, 3)} nats per code."]
     return out
 
 

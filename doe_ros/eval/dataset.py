@@ -18,7 +18,10 @@ with its episode history (up to the model's `history_frames`, never across episo
   references in its own token space say where the error comes from: `tokenizer` (the real frame through
   the VQ and back: the best any predicted code grid can score) and `copy_last_codes` (the last frame's codes
   decoded: "nothing changes" said in tokens), and `code_match` is the fraction of grid cells whose code
-  equals the real frame's (the imagined codes, and the last frame's).
+  equals the real frame's (the imagined codes, and the last frame's). `model_teacher_forced` scores the
+  +0.5 s frame's real codes under the model, each cell predicted from the real cells before it
+  (`DoeWorldModel.next_frame_scores`): its likeliest code's match and the cross-entropy (nats per code), the
+  one-step prediction without what free-running generation adds (its own earlier cells, guidance, sampling).
 
 Writes `metrics.json` (and `report.md` with plots) into --out and prints the headline numbers as JSON.
 """
@@ -45,6 +48,7 @@ VIDEO_METRICS = ("psnr", "ssim", "code_match")
 VIDEO_REFERENCES = (("", "model", VIDEO_METRICS), ("copy_last_", "copy_last_frame", ("psnr", "ssim")),
                     ("copy_last_codes_", "copy_last_codes", VIDEO_METRICS),
                     ("tokenizer_", "tokenizer", ("psnr", "ssim")))
+TEACHER_FORCED = ("teacher_forced_", "model_teacher_forced", ("code_match", "nll"))  # +0.5 s only
 DESCRIPTION_FACTS = ("lane_index", "lane_count", "lead_present", "lead_distance", "lead_rel_speed")
 ACTION_FACTS = ("action",)      # stated by the action-in-words turn that follows the description
 CONFUSION_FACTS = ("action", "lane_count")  # exact-match facts whose confusion table the vqa report shows
@@ -291,6 +295,11 @@ def _video_item(source: SampleSource, model, window: list, index: int) -> dict:
             item[f"psnr_{k}"] = psnr(imagined[k - 1], real[k])
             item[f"ssim_{k}"] = ssim(imagined[k - 1], real[k])
             real_codes = vq.encode(real[k]).cpu()
+            if k == 1:  # the one-step prediction of the same frame (the first waypoint is its motion)
+                prefix, _, _ = TEACHER_FORCED
+                scores = model.next_frame_scores(model_frames(window), np.asarray(sample.future_plan[0]), real_codes)
+                item[f"{prefix}code_match_1"] = float((scores.predicted == real_codes).float().mean())
+                item[f"{prefix}nll_1"] = float(-scores.logprob.mean())
             round_trip = vq.decode(real_codes)
             item[f"tokenizer_psnr_{k}"] = psnr(round_trip, real[k])
             item[f"tokenizer_ssim_{k}"] = ssim(round_trip, real[k])
@@ -449,6 +458,11 @@ def _score_video(source: SampleSource, results: list[dict], cfg: EvalConfig) -> 
                 if not values:
                     no_model = name != "copy_last_frame" and scored
                     out["reasons"][key] = "no model (--model none)" if no_model else "no sample has the future frames"
+        if k == IMAGINE_STEPS[0]:
+            prefix, name, metrics = TEACHER_FORCED
+            for metric in metrics:
+                values = [r[f"{prefix}{metric}_{k}"] for r in scored if f"{prefix}{metric}_{k}" in r]
+                out["video"][f"{name}_{metric}_{label}"] = float(np.mean(values)) if values else None
         imagined = [r["imagined"][k] for r in scored if "imagined" in r]
         real = [r["real"][k] for r in scored if "imagined" in r]
         key = f"model_fid_{label}"
@@ -532,6 +546,9 @@ def write_report(metrics: dict, out: Path) -> Path:
         rep.table(["metric", "model", "copy-last-frame", "copy-last-codes", "tokenizer round trip"],
                   [[f"{m} {t}", *(v.get(f"{name}_{m}_{t}") for _, name, _ in VIDEO_REFERENCES)]
                    for m in VIDEO_METRICS for t in ("0.5s", "1.5s")])
+        _, name, _ = TEACHER_FORCED
+        rep.text(f"Teacher-forced +0.5 s (each cell from the real cells before it): likeliest code matches "
+                 f"{v.get(f'{name}_code_match_0.5s')}, cross-entropy {v.get(f'{name}_nll_0.5s')} nats per code")
         rep.text(f"FID (+0.5 s / +1.5 s): {v.get('model_fid_0.5s')} / {v.get('model_fid_1.5s')} "
                  f"({metrics.get('fid_extractor', 'n/a')})")
         values = {"model": {k: v.get(f"model_{k}") for k in ("psnr_0.5s", "psnr_1.5s")},

@@ -73,6 +73,13 @@ class SamplingConfig:
     # plans: waypoint 1's y and yaw drafted from the last plan and checked in the masks' pass
     # (decode.decode_plan(draft=...)): the same plan, one forward pass instead of three when the guess holds
     draft_plan: bool = True
+    # imagination sees only the newest `imagine_frames` frames, encoded afresh from BOS as the imagine task's
+    # training examples hold them (0: the whole live context of history_frames)
+    imagine_frames: int = 0
+
+    def __post_init__(self) -> None:
+        if self.imagine_frames < 0:
+            raise ValueError(f"sampling.imagine_frames must be >= 0 (0: every history frame), got {self.imagine_frames}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict for config.json."""
@@ -186,8 +193,10 @@ class DoeConfig:
             # answers and the action in words are greedy, descriptions sampled at 0.3 (Doe-1's), chosen on val-v1:
             # greedy answers BLEU-4 0.407 vs 0.322 sampled at 0.5; a greedy action 63.5 vs 62.3% right and the
             # reasoned plan after it L2 3 s 2.02 vs 2.08 m; greedy descriptions made that plan worse (MODEL.md)
+            # imagination on the newest 2 frames, as the imagine task trains (TaskFrames.imagine 3: 2 context
+            # frames + the drawn one); chosen on val-v1: +0.5 s PSNR 21.2 vs 20.6 dB on the 5 history frames
             sampling=SamplingConfig(image_top_k=64, plan_value_mean=True, plan_top_p=0.3, answer_temperature=0.0,
-                                    action_temperature=0.0),
+                                    action_temperature=0.0, imagine_frames=2),
         )
 
     @classmethod

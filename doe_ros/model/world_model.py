@@ -84,6 +84,15 @@ class FrameEntry:
         return len(self.prompt_ids) + len(self.image_ids) + len(self.plan_ids or [])
 
 
+@dataclass(frozen=True)
+class NextFrameScores:
+    """`DoeWorldModel.next_frame_scores`: per cell of a true next frame, what the model predicts from the true
+    cells before it."""
+
+    predicted: torch.Tensor  # (h, w) codebook indices: the likeliest code of each cell
+    logprob: torch.Tensor    # (h, w) log-probability (nats) of the true code, among the image codes
+
+
 @dataclass
 class TailStash:
     """The frame `_drop_tail` last removed, with its cache slots: putting the same frame back at the same
@@ -355,8 +364,9 @@ class DoeWorldModel:
         With `codes_out`, each frame's generated (h, w) code grid is appended to it too (evaluation compares
         the codes themselves with the real frame's).
 
-        The live context is locked only while it is brought to `frames` and forked: the frames are generated
-        in the fork, so other calls (a planner on the next camera frame) run meanwhile instead of waiting
+        The live context is locked only while it is brought to `frames` and forked (or its newest
+        `sampling.imagine_frames` frames' tokens copied, to encode afresh): the frames are generated outside
+        it, so other calls (a planner on the next camera frame) run meanwhile instead of waiting
         seconds. The transformer's forward may run in two threads at once: its state is per call, except the
         RoPE table (only ever grown, same values) and the bf16 weight copies (rebuilt whole, then swapped in).
         """
@@ -366,10 +376,12 @@ class DoeWorldModel:
         with self._lock:
             stats = self._begin("imagine")
             entry = self._sync(frames, stats)
-            cache = self.stream.cache.fork()  # what-if: the live context stays untouched
-            cache.truncate(self.stream.image_end)  # the fork's tip: the image
+            cache, fresh = self._imagine_context()
             config, gen = self.config, self._generator(entry, "imagine")
         t0 = time.perf_counter()
+        if fresh:
+            feed(self.transformer, cache, fresh)
+            stats.tokens_prompt += len(fresh)
         s, h_w = config.sampling, config.grid
         b = self.builder
         images = []
@@ -389,6 +401,63 @@ class DoeWorldModel:
         with self._lock:
             self._end(stats)
         return images
+
+    @torch.inference_mode()
+    def next_frame_scores(self, frames: Sequence[Frame], motion: np.ndarray, codes: torch.Tensor) -> NextFrameScores:
+        """Teacher-forced prediction of the frame after `frames` reached by `motion` ((3,) dx, dy, dyaw, the
+        convention of `Frame.ego_motion`), whose true (h, w) VQ `codes` are given: every cell is predicted from
+        the context and the true cells before it, in one pass, with no guidance and no sampling. Sets the
+        model's one-step prediction apart from what free-running generation (`imagine`) adds to it: the
+        errors of its own earlier cells, guidance, temperature."""
+        codes = torch.as_tensor(codes).long().cpu()
+        h, w = self.config.grid
+        if tuple(codes.shape) != (h, w):
+            raise ValueError(f"codes: expected the {h}x{w} grid of the config, got shape {tuple(codes.shape)}")
+        motion = np.asarray(motion, dtype=np.float64)
+        if motion.shape != (3,) or not np.all(np.isfinite(motion)):
+            raise ValueError(f"motion: expected a finite (3,) array, got shape {motion.shape}")
+        with self._lock:
+            stats = self._begin("score_next_frame")
+            self._sync(frames, stats)
+            cache, fresh = self._imagine_context()
+        if fresh:
+            feed(self.transformer, cache, fresh)
+        b = self.builder
+        prompt = b.plan_turn_ids(motion) + b.prompt_ids(b.draw_prompt(False))
+        block = b.image_block_ids(codes)
+        window = self.masks.window(self.masks.image_codes)
+        x = torch.tensor([prompt + block], dtype=torch.long, device=self.device)
+        logits = self.transformer(x, cache, vocab=window)[0].float()
+        # the code of cell (r, c) is block[3 + r * (w + 1) + c]; the logits that predict it sit one before
+        cells = torch.arange(h * w)
+        at = len(prompt) + 3 + (cells // w) * (w + 1) + cells % w - 1
+        allowed = self.masks.image_codes[window.start:window.stop]  # a window may hold other ids too
+        logp = torch.log_softmax(logits[at.to(logits.device)].masked_fill(~allowed, float("-inf")), dim=-1).cpu()
+        ids = torch.as_tensor(self.layout.codes_to_ids(codes.flatten())).long() - window.start
+        with self._lock:
+            self._end(stats)
+        return NextFrameScores(
+            predicted=self.layout.ids_to_codes(logp.argmax(-1) + window.start).reshape(h, w),
+            logprob=logp.gather(1, ids[:, None]).reshape(h, w))
+
+    def _imagine_context(self) -> tuple[KVCache, list[int]]:
+        """(cache, ids still to feed into it) that imagination starts from, ending with the live context's last
+        image (call under the lock; feed the ids outside it). A fork of the live context (the what-if leaves it
+        untouched), or, when `sampling.imagine_frames` keeps fewer frames than it holds, a new cache for those
+        frames from BOS: the layout of the imagine task's training examples (the first kept frame under the
+        first-image prompt; the live context's kept frames were encoded after older ones)."""
+        st = self.stream
+        n = self.config.sampling.imagine_frames
+        if n <= 0 or n >= len(st.frames):
+            cache = st.cache.fork()
+            cache.truncate(st.image_end)  # the fork's tip: the image
+            return cache, []
+        b = self.builder
+        ids = [self.layout.bos]
+        kept = st.frames[-n:]
+        for i, f in enumerate(kept):
+            ids += b.prompt_ids(b.draw_prompt(first=i == 0)) + f.image_ids + (f.plan_ids if i < n - 1 else [])
+        return self.transformer.new_cache(dtype=st.cache.dtype), ids
 
     def numerics(self) -> dict[str, str]:
         """The weight forms in use as the values of the parameters that select them (what "auto" chose on this

@@ -116,6 +116,8 @@ SAMPLING_FIELDS: dict[str, list[tuple[str, str, tuple[float, float] | None, str]
         ("temperature", "image_temperature", (0.0, 2.0), "sampling temperature of imagined image tokens (0 = greedy)"),
         ("top_k", "image_top_k", (0, MAX_TOP_K), "top-k of image tokens (0 = whole codebook)"),
         ("cfg_scale", "cfg_scale", (1.0, 20.0), "classifier-free guidance inside images (1 = off)"),
+        ("frames", "imagine_frames", (0, 16), "newest frames imagination sees, encoded afresh from BOS as the imagine "
+         "task trains (0 = every history frame)"),
     ],
     "plan": [
         ("top_p", "plan_top_p", (0.0, 1.0), "probability mass of the bins whose mean decodes each plan value, where "

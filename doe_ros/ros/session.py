@@ -440,8 +440,9 @@ class DriveSession:
         frames = self._frames(entry)
         if self._users > 1:
             # Beside other nodes (bringup), in the caller's thread and not under the model lock: the model
-            # locks its live context only to fork it and generates the frames in the fork, so the planner and
-            # perception keep answering on the model thread during the seconds this takes.
+            # locks its live context only to fork it (or to copy its newest frames' tokens, with
+            # sampling.imagine_frames) and generates the frames outside it, so the planner and perception keep
+            # answering on the model thread during the seconds this takes.
             self.use_threads()
             imagined = list(self.model.imagine(frames, actions))
         else:  # a predictor alone plans and imagines in turn: both on the model thread (one OpenMP pool)

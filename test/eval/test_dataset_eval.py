@@ -131,6 +131,9 @@ def test_video_and_vqa_tasks_through_the_cli(shards, tmp_path, capsys):
     for key in ("model_code_match_0.5s", "copy_last_codes_code_match_1.5s"):
         assert 0.0 <= video[key] <= 1.0, key
     assert "copy_last_frame_code_match_0.5s" not in video and "tokenizer_code_match_0.5s" not in video
+    # teacher-forced at +0.5 s: an untrained model spreads its mass over the 64 codes of the tiny codebook
+    assert 0.0 <= video["model_teacher_forced_code_match_0.5s"] <= 1.0
+    assert video["model_teacher_forced_nll_0.5s"] > 1.0
     out = tmp_path / "vqa"
     assert cli_main(["eval", "vqa", "--data", str(shards), "--model", "random-tiny", "--limit", "3", "--no-meteor",
                      "--out", str(out), "--no-progress"]) == 0

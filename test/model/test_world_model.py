@@ -491,3 +491,51 @@ def test_the_action_in_words_samples_with_its_own_settings(model):
     finally:
         model.config = base
         model.reset()
+
+
+def test_next_frame_scores_agree_with_greedy_imagination():
+    """Teacher-forced on the codes greedy unguided imagination drew, every cell's likeliest code is the one drawn
+    (each was the argmax given the cells before it); other codes score lower, and log-probabilities are <= 0."""
+    model = DoeWorldModel.random_init(TINY, seed=3)
+    model.config = model.config.with_changes(sampling=replace(model.config.sampling, image_temperature=0.0,
+                                                              cfg_scale=1.0))
+    frames = make_frames(3, seed=5)
+    drawn: list[torch.Tensor] = []
+    model.imagine(frames, MOTION[None], codes_out=drawn)
+    scores = model.next_frame_scores(frames, MOTION, drawn[0])
+    assert scores.predicted.shape == scores.logprob.shape == TINY.grid
+    assert torch.equal(scores.predicted, drawn[0])
+    assert bool((scores.logprob <= 0).all())
+    other = (drawn[0] + 1) % TINY.vq.n_embed
+    worse = model.next_frame_scores(frames, MOTION, other)
+    assert float(worse.logprob.mean()) < float(scores.logprob.mean())
+    with pytest.raises(ValueError, match="grid"):
+        model.next_frame_scores(frames, MOTION, drawn[0][:-1])
+    with pytest.raises(ValueError, match="motion"):
+        model.next_frame_scores(frames, MOTION[:2], drawn[0])
+
+
+def test_imagine_frames_encodes_the_newest_frames_afresh():
+    """sampling.imagine_frames 2 on a 4-frame context imagines what a model given only the newest 2 frames does
+    (BOS, the first-image prompt, positions from 0: the imagine task's training layout), and leaves the live
+    context of all 4 frames as it was."""
+    frames = make_frames(4, seed=8)
+    base = DoeWorldModel.random_init(TINY, seed=4)
+    short = DoeWorldModel.random_init(TINY, seed=4)
+    short.config = short.config.with_changes(sampling=replace(short.config.sampling, imagine_frames=2))
+    actions = np.cumsum(np.array([MOTION, MOTION]), axis=0)
+    mine: list[torch.Tensor] = []
+    short.imagine(frames, actions, codes_out=mine)
+    ref: list[torch.Tensor] = []
+    base.imagine(frames[-2:], actions, codes_out=ref)
+    assert all(torch.equal(a, b) for a, b in zip(mine, ref))
+    assert short.stream.stamps == [f.stamp_ns for f in frames]
+    full: list[torch.Tensor] = []
+    base.reset()
+    base.imagine(frames, actions, codes_out=full)  # the whole context draws other frames
+    assert not all(torch.equal(a, b) for a, b in zip(full, ref))
+    scores = short.next_frame_scores(frames, MOTION, mine[0])
+    base.reset()  # (a live context trimmed to 2 frames keeps keys computed after the older ones)
+    assert torch.allclose(scores.logprob, base.next_frame_scores(frames[-2:], MOTION, mine[0]).logprob, atol=1e-5)
+    with pytest.raises(ValueError, match="imagine_frames"):
+        replace(short.config.sampling, imagine_frames=-1)

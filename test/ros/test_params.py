@@ -99,6 +99,8 @@ def test_predictor_ranges_and_valid_changes(ros, model_dir, loaded):
     assert _set(node, "camera_frame_id", "").successful  # '' = the input's frame id
     assert _set(node, "image.top_k", 7).successful
     assert loaded.model.config.sampling.image_top_k == 7  # reached the shared model
+    assert not _set(node, "image.frames", 17).successful
+    assert _set(node, "image.frames", 2).successful and loaded.model.config.sampling.imagine_frames == 2
     assert _set(node, "diagnostic_updater.period", 2.0).successful
     assert node.diagnostics._timer.timer_period_ns == 2_000_000_000
 
