@@ -194,9 +194,10 @@ class DoeConfig:
             # greedy answers BLEU-4 0.407 vs 0.322 sampled at 0.5; a greedy action 63.5 vs 62.3% right and the
             # reasoned plan after it L2 3 s 2.02 vs 2.08 m; greedy descriptions made that plan worse (MODEL.md)
             # imagination on the newest 2 frames, as the imagine task trains (TaskFrames.imagine 3: 2 context
-            # frames + the drawn one); chosen on val-v1: +0.5 s PSNR 21.2 vs 20.6 dB on the 5 history frames
-            sampling=SamplingConfig(image_top_k=64, plan_value_mean=True, plan_top_p=0.3, answer_temperature=0.0,
-                                    action_temperature=0.0, imagine_frames=2),
+            # frames + the drawn one); chosen on val-v1: +0.5 s PSNR 21.2 vs 20.6 dB on the 5 history frames;
+            # guidance 2.0 (Lumina-mGPT's 3.0 before), chosen on val-v1 with 2 frames: 21.38 vs 21.11 dB
+            sampling=SamplingConfig(image_top_k=64, cfg_scale=2.0, plan_value_mean=True, plan_top_p=0.3,
+                                    answer_temperature=0.0, action_temperature=0.0, imagine_frames=2),
         )
 
     @classmethod
