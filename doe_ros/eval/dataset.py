@@ -11,7 +11,8 @@ with its episode history (up to the model's `history_frames`, never across episo
   across the expert's heading (signed bias, mean absolute) and, when the data holds several scenarios,
   every metric per scenario (`by_scenario`).
 - vqa: descriptions (BLEU/ROUGE-L/CIDEr-D/METEOR, fact accuracy of `narrator.parse_facts` against the
-  frame's facts, with the confusion of the stated action and lane count) and answers to the frame's QA
+  frame's facts, with the confusion of the stated action, lane count and lead sentence: none, far or a
+  distance) and answers to the frame's QA
   pairs (captions; keyword AP/AR on counterfactual pairs).
 - video: frames imagined along the GT plan vs the episode's real frames at +0.5 s and +1.5 s (PSNR, SSIM,
   FID on an in-project random-conv extractor), beside the copy-last-frame baseline. With a model, two
@@ -52,6 +53,7 @@ TEACHER_FORCED = ("teacher_forced_", "model_teacher_forced", ("code_match", "nll
 DESCRIPTION_FACTS = ("lane_index", "lane_count", "lead_present", "lead_distance", "lead_rel_speed")
 ACTION_FACTS = ("action",)      # stated by the action-in-words turn that follows the description
 CONFUSION_FACTS = ("action", "lane_count")  # exact-match facts whose confusion table the vqa report shows
+# (and metrics.facts.LEAD_STATE: none / far / near, derived from the lead sentence)
 CHUNKS_PER_WORKER = 4           # work items per worker: a balanced pool without losing context reuse
 RANDOM_MODELS = {"random": "builtin", "random-builtin": "builtin", "random-tiny": "tiny"}
 RANDOM_SEED = 0
@@ -387,10 +389,21 @@ def _score_planning(source: SampleSource, results: list[dict], cfg: EvalConfig) 
     return out
 
 
+def stated_facts(description: str, action_text: str = "") -> dict:
+    """The facts a generated description states (DESCRIPTION_FACTS and the derived lead sentence, none / far /
+    near) and the action its action-in-words answer states, as `narrator.parse_facts` reads them."""
+    from doe_ros.eval.metrics.facts import LEAD_STATE, with_lead_state
+    from doe_ros.world.narrator import parse_facts
+
+    described = with_lead_state(parse_facts(description))
+    facts = {k: v for k, v in described.items() if k in (*DESCRIPTION_FACTS, LEAD_STATE)}
+    facts.update({k: v for k, v in parse_facts(action_text).items() if k in ACTION_FACTS})
+    return facts
+
+
 def _score_vqa(source: SampleSource, results: list[dict], cfg: EvalConfig) -> dict:
     from doe_ros.eval.metrics import caption_scores, counterfactual_scores, fact_accuracy, fact_confusion
-    from doe_ros.eval.metrics.facts import DEFAULT_FACTS, FactSpec
-    from doe_ros.world.narrator import parse_facts
+    from doe_ros.eval.metrics.facts import DEFAULT_FACTS, LEAD_STATE, FactSpec, with_lead_state
 
     out: dict = {"descriptions": None, "facts": None, "answers": None, "counterfactual": None, "reasons": {}}
     if not any("description" in r for r in results):
@@ -407,14 +420,11 @@ def _score_vqa(source: SampleSource, results: list[dict], cfg: EvalConfig) -> di
     specs = [s for s in DEFAULT_FACTS if s.key in keys] or [FactSpec(k) for k in keys]
     truth = [source[r["index"]].facts for r in results]
     if any(any(t.get(s.key) is not None for s in specs) for t in truth):
-        stated = []
-        for r in results:  # the description's facts, and the action from the action-in-words answer
-            facts = {k: v for k, v in parse_facts(r["description"]).items() if k in DESCRIPTION_FACTS}
-            facts.update({k: v for k, v in parse_facts(r.get("action_text", "")).items() if k in ACTION_FACTS})
-            stated.append(facts)
+        stated = [stated_facts(r["description"], r.get("action_text", "")) for r in results]
         out["facts"] = fact_accuracy(stated, truth, specs)
         # which actions the model takes for which: what a fact's accuracy alone does not tell
-        out["facts"]["confusion"] = {k: fact_confusion(stated, truth, k) for k in CONFUSION_FACTS
+        truth = [with_lead_state(f) for f in truth]
+        out["facts"]["confusion"] = {k: fact_confusion(stated, truth, k) for k in (*CONFUSION_FACTS, LEAD_STATE)
                                      if any(t.get(k) is not None for t in truth)}
     else:
         out["reasons"]["facts"] = "the data's facts hold none of " + ", ".join(keys)

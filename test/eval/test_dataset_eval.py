@@ -10,7 +10,8 @@ import pytest
 from doe_ros.cli import main as cli_main
 from doe_ros.data.schema import Agent, EpisodeData, EpisodeMeta, Sample
 from doe_ros.data.shards import write_shards
-from doe_ros.eval.dataset import EvalConfig, constant_velocity_baseline, evaluate, write_report
+from doe_ros.eval.dataset import EvalConfig, constant_velocity_baseline, evaluate, stated_facts, write_report
+from doe_ros.eval.metrics.facts import LEAD_STATE
 
 FRAMES = 12
 STEPS = 6
@@ -147,3 +148,12 @@ def test_video_and_vqa_tasks_through_the_cli(shards, tmp_path, capsys):
     assert sum(conf["action"]["counts"]["speed_up"].values()) == 3
     assert "action: true (rows) vs stated (columns)" in (out / "report.md").read_text()
     assert vqa["answers"] is None and "answers" in vqa["reasons"]  # these samples carry no QA pairs
+
+
+def test_stated_facts_keep_the_lead_sentence_and_take_the_action_from_its_own_text():
+    far = stated_facts("It drives in lane 2 of 4, counted from the left. The lead vehicle is more than 50 m ahead.",
+                       "Slow down.")
+    assert far == {"lane_index": 2, "lane_count": 4, "lead_present": True, "lead_distance": None,
+                   "lead_rel_speed": None, LEAD_STATE: "far", "action": "slow_down"}
+    near = stated_facts("The lead vehicle is 23.40 m ahead; its relative speed is -1.2 m/s. Slow down.")
+    assert near[LEAD_STATE] == "near" and near["lead_distance"] == 23.4 and "action" not in near

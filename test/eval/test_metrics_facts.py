@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from doe_ros.eval.metrics.facts import NOT_STATED, FactSpec, fact_accuracy, fact_confusion
+from doe_ros.eval.metrics.facts import LEAD_STATE, NOT_STATED, FactSpec, fact_accuracy, fact_confusion, with_lead_state
+from doe_ros.world.narrator import parse_facts
 
 
 def test_fact_accuracy_by_hand():
@@ -50,3 +51,14 @@ def test_fact_confusion_by_hand():
     assert fact_confusion([{"n": 3}], [{"n": 4}], "n") == {"labels": ["3", "4"], "counts": {"4": {"3": 1}}}
     with pytest.raises(ValueError):
         fact_confusion([{}], [], "action")
+
+
+def test_lead_state_follows_the_lead_sentence_the_narrator_parses():
+    near = parse_facts("The lead vehicle is 23.40 m ahead; its relative speed is -1.2 m/s.")
+    far = parse_facts("The lead vehicle is more than 50 m ahead.")
+    assert with_lead_state(near)[LEAD_STATE] == "near" and with_lead_state(far)[LEAD_STATE] == "far"
+    assert with_lead_state({"lead_present": False, "lead_far": False})[LEAD_STATE] == "none"
+    assert LEAD_STATE not in with_lead_state({"lane_count": 2})  # no lead sentence: nothing stated
+    # a near lead described as far: the distance is missed for want of a number, not a wrong one
+    conf = fact_confusion([with_lead_state(far)], [with_lead_state(near)], LEAD_STATE)
+    assert conf["counts"] == {"near": {"far": 1}}

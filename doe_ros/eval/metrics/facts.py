@@ -66,6 +66,18 @@ def fact_accuracy(predicted: Sequence[dict], truth: Sequence[dict],
     return out
 
 
+LEAD_STATE = "lead"  # derived fact: "none", "far" (more than 50 m ahead, no numbers) or "near" (distance stated)
+
+
+def with_lead_state(facts: dict) -> dict:
+    """`facts` plus LEAD_STATE where `lead_present` is known: which of the three lead sentences applies, so a
+    confusion table shows whether a missed distance was a wrong number or no number at all."""
+    if facts.get("lead_present") is None:
+        return dict(facts)
+    state = "none" if not facts["lead_present"] else "far" if facts.get("lead_far") else "near"
+    return {**facts, LEAD_STATE: state}
+
+
 NOT_STATED = "(not stated)"  # a confusion table's column for a generated text that states no value
 
 
