@@ -29,13 +29,14 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from doe_ros.data.shards import ShardDataset
-from doe_ros.eval.metrics.facts import fact_accuracy
+from doe_ros.eval.metrics.facts import LEAD_STATE, LEAD_STATES, fact_accuracy, with_lead_state
 from doe_ros.model.image import fit_image
 from doe_ros.model.vq import VQGAN
 from doe_ros.world.narrator import ACTIONS
 
-LEAD_CLASSES = ("none", "far", "near")  # no lead vehicle / "more than 50 m ahead" / a stated distance
+NO_LEAD, FAR_LEAD, NEAR_LEAD = LEAD_STATES
 MAX_LANES = 8
+NUMBER_SCALE = {"lead_distance": 10.0, "lead_rel_speed": 2.0}  # regression targets divided by these (m, m/s)
 
 
 @dataclass(frozen=True)
@@ -62,14 +63,14 @@ def _labels(ds: ShardDataset) -> dict[str, np.ndarray]:
     for i in range(n):
         f = ds.sample(i, copy_image=False).facts
         facts.append(f)
-        out["lane_count"][i] = f.get("lane_count") if f.get("lane_count") is not None else -1
-        out["lane_index"][i] = f.get("lane_index") if f.get("lane_index") is not None else -1
+        for key in ("lane_count", "lane_index"):
+            out[key][i] = -1 if f.get(key) is None else f[key]
         out["action"][i] = ACTIONS.index(f["action"]) if f.get("action") in ACTIONS else -1
-        if f.get("lead_present"):
-            out["lead"][i] = 1 if f.get("lead_distance") is None else 2
-            if f.get("lead_distance") is not None:
-                out["lead_distance"][i] = f["lead_distance"]
-                out["lead_rel_speed"][i] = f["lead_rel_speed"]
+        lead = with_lead_state(f).get(LEAD_STATE, NO_LEAD)
+        out["lead"][i] = LEAD_STATES.index(lead)
+        if f.get("lead_distance") is not None:
+            out["lead_distance"][i] = f["lead_distance"]
+            out["lead_rel_speed"][i] = f["lead_rel_speed"]
     out["facts"] = facts
     return out
 
@@ -124,7 +125,7 @@ class Probe(nn.Module):
         self.body = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(grid), nn.Flatten(),
                                   nn.Linear(width * grid[0] * grid[1], 256), nn.SiLU())
         self.heads = nn.ModuleDict({"lane_count": nn.Linear(256, lane_classes), "lane_index": nn.Linear(256, lane_classes),
-                                    "lead": nn.Linear(256, len(LEAD_CLASSES)), "action": nn.Linear(256, len(ACTIONS)),
+                                    "lead": nn.Linear(256, len(LEAD_STATES)), "action": nn.Linear(256, len(ACTIONS)),
                                     "lead_distance": nn.Linear(256, 1), "lead_rel_speed": nn.Linear(256, 1)})
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -135,7 +136,7 @@ class Probe(nn.Module):
 def _loss(out: dict[str, torch.Tensor], y: dict[str, torch.Tensor]) -> torch.Tensor:
     loss = sum(F.cross_entropy(out[k], y[k], ignore_index=-1) for k in ("lane_count", "lane_index", "action"))
     loss = loss + F.cross_entropy(out["lead"], y["lead"])
-    for k, scale in (("lead_distance", 10.0), ("lead_rel_speed", 2.0)):
+    for k, scale in NUMBER_SCALE.items():
         m = ~torch.isnan(y[k])
         if m.any():
             loss = loss + F.smooth_l1_loss(out[k][m, 0], y[k][m] / scale)
@@ -178,13 +179,12 @@ def predict_facts(probe: Probe, feats: torch.Tensor, window: np.ndarray, rows: n
     for s in range(0, len(rows), 256):
         o = probe(_batch(feats, window, rows[s : s + 256]))
         for b in range(o["lead"].shape[0]):
-            lead = LEAD_CLASSES[int(o["lead"][b].argmax())]
+            lead = LEAD_STATES[int(o["lead"][b].argmax())]
             f = {"lane_count": int(o["lane_count"][b].argmax()), "lane_index": int(o["lane_index"][b].argmax()),
-                 "action": ACTIONS[int(o["action"][b].argmax())], "lead_present": lead != "none",
-                 "lead_distance": None, "lead_rel_speed": None}
-            if lead == "near":
-                f["lead_distance"] = float(o["lead_distance"][b, 0]) * 10.0
-                f["lead_rel_speed"] = float(o["lead_rel_speed"][b, 0]) * 2.0
+                 "action": ACTIONS[int(o["action"][b].argmax())], "lead_present": lead != NO_LEAD,
+                 "lead_far": lead == FAR_LEAD}
+            for key, scale in NUMBER_SCALE.items():  # numbers only in the near-lead sentence
+                f[key] = float(o[key][b, 0]) * scale if lead == NEAR_LEAD else None
             out.append(f)
     return out
 
@@ -194,9 +194,9 @@ def prior_facts(labels: dict, n: int) -> list[dict]:
     def common(v: np.ndarray) -> int:
         v = v[v >= 0]
         return int(np.bincount(v).argmax())
-    lead = LEAD_CLASSES[common(labels["lead"])]
+    lead = LEAD_STATES[common(labels["lead"])]
     f = {"lane_count": common(labels["lane_count"]), "lane_index": common(labels["lane_index"]),
-         "action": ACTIONS[common(labels["action"])], "lead_present": lead != "none",
+         "action": ACTIONS[common(labels["action"])], "lead_present": lead != NO_LEAD,
          "lead_distance": float(np.nanmedian(labels["lead_distance"])),
          "lead_rel_speed": float(np.nanmedian(labels["lead_rel_speed"]))}
     return [dict(f) for _ in range(n)]

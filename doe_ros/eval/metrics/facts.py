@@ -66,7 +66,8 @@ def fact_accuracy(predicted: Sequence[dict], truth: Sequence[dict],
     return out
 
 
-LEAD_STATE = "lead"  # derived fact: "none", "far" (more than 50 m ahead, no numbers) or "near" (distance stated)
+LEAD_STATE = "lead"  # derived fact: one of LEAD_STATES
+LEAD_STATES = ("none", "far", "near")  # no lead vehicle / "more than 50 m ahead" (no numbers) / a distance stated
 
 
 def with_lead_state(facts: dict) -> dict:
@@ -74,7 +75,8 @@ def with_lead_state(facts: dict) -> dict:
     confusion table shows whether a missed distance was a wrong number or no number at all."""
     if facts.get("lead_present") is None:
         return dict(facts)
-    state = "none" if not facts["lead_present"] else "far" if facts.get("lead_far") else "near"
+    none, far, near = LEAD_STATES
+    state = none if not facts["lead_present"] else far if facts.get("lead_far") else near
     return {**facts, LEAD_STATE: state}
 
 
