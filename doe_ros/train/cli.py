@@ -42,6 +42,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     lm.add_argument("--out", type=Path, required=True, help="run folder (checkpoints, logs, final model/)")
     lm.add_argument("--eval-data", type=Path, help="held-out shards for periodic evaluation")
     lm.add_argument("--resume", type=Path, help="checkpoint folder, or a run folder (its latest checkpoint)")
+    lm.add_argument("--init", type=Path, help="fine-tune: start from the weights (and VQ, BPE) of a saved model "
+                    "folder, e.g. models/doe_builtin; optimizer and schedule start afresh")
     lm.add_argument("--config", type=Path, help="JSON with LMTrainConfig fields")
     lm.add_argument("--model", choices=("builtin", "tiny"))
     lm.add_argument("--steps", type=int)
@@ -92,7 +94,8 @@ def run(args: argparse.Namespace) -> int:
                                  micro_batch=args.micro_batch, eval_every=args.eval_every,
                                  save_every=args.save_every, log_every=args.log_every, device=args.device,
                                  seed=args.seed, threads=args.threads)
-            train_lm(cfg, args.data, args.out, vq=args.vq, eval_data=args.eval_data, resume=args.resume)
+            train_lm(cfg, args.data, args.out, vq=args.vq, eval_data=args.eval_data, resume=args.resume,
+                     init=args.init)
         else:
             from doe_ros.train.recipe import RecipeConfig, run_recipe
 

@@ -7,6 +7,10 @@ cosine schedule. bf16 autocast on CUDA, fp32 on CPU. Checkpoints are folders: th
 (`save_pretrained`), `trainer_state.json` (step + the train config), `optimizer.pt` (tensors only,
 loaded with weights_only=True) and one `rng-rank{r}.pt` per rank. Resuming refuses a checkpoint whose
 architecture differs from the run's config and names the first differing field.
+
+Fine-tuning (`init`): a run may start from the weights of a saved model folder (`save_pretrained`, e.g. the
+shipped `models/doe_builtin` or a converted checkpoint) instead of fresh ones: its VQ and BPE are kept, the
+architecture is checked the same way, and the optimizer and schedule start at step 0.
 """
 
 from __future__ import annotations
@@ -219,15 +223,27 @@ def text_from_rank0(ds, config: DoeConfig, env: DistEnv) -> TextTokenizer:
                          action_cfg=config.action)
 
 
+def load_init_model(path: str | Path) -> DoeWorldModel:
+    """The weights a fine-tuning run starts from: a saved model folder; a clear UserError when it is not one."""
+    path = Path(path)
+    if not (path / "config.json").is_file():
+        raise UserError(f"init: {path} is not a saved model folder (no config.json); expected a folder written "
+                        f"by save_pretrained, e.g. models/doe_builtin or a training run's model/")
+    return DoeWorldModel.from_pretrained(path, device="cpu", prefill_dtype=None,  # trains exact
+                                         decode_weights=None)
+
+
 def build_model(cfg: LMTrainConfig, ds, vq_dir: str | Path | None, resume: Path | None,
-                env: DistEnv) -> DoeWorldModel:
-    """A fresh model (VQ from `vq_dir`, BPE from the shards) or the checkpoint's, architecture-checked."""
-    if resume is not None:
-        model = DoeWorldModel.from_pretrained(resume, device="cpu", prefill_dtype=None,  # trains exact
-                                              decode_weights=None)
+                env: DistEnv, init: Path | None = None) -> DoeWorldModel:
+    """A fresh model (VQ from `vq_dir`, BPE from the shards), or the weights of a checkpoint (`resume`) or of a
+    saved model (`init`), architecture-checked against the run's config."""
+    start = resume if resume is not None else init
+    if start is not None:
+        model = load_init_model(start) if resume is None else DoeWorldModel.from_pretrained(
+            start, device="cpu", prefill_dtype=None, decode_weights=None)
         vq = VQGAN.from_pretrained(vq_dir) if vq_dir is not None else model.vq
         expected = cfg.doe_config(vq)
-        check_architecture(expected, model.config, resume)
+        check_architecture(expected, model.config, start)
         # decoding settings are not trained: the run's preset wins over what the checkpoint was saved with
         model.config = model.config.with_changes(sampling=expected.sampling)
     else:
@@ -278,18 +294,22 @@ class Trainer:
 
     def __init__(self, cfg: LMTrainConfig, data: str | Path, out: str | Path, vq: str | Path | None = None,
                  eval_data: str | Path | None = None, resume: str | Path | None = None,
-                 env: DistEnv | None = None):
+                 env: DistEnv | None = None, init: str | Path | None = None):
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         self.env = env or init_distributed(cfg.device)
         self.out = Path(out)
         ds = open_shards(data)
         ckpt = resolve_checkpoint(resume) if resume is not None else None
+        if ckpt is not None and init is not None:
+            raise UserError("lm: give --resume (continue a run) or --init (start a run from a model's weights), "
+                            "not both; a resumed fine-tuning run needs only --resume")
         self.start_step = 0
         if ckpt is not None:
             state = json.loads((ckpt / STATE_FILE).read_text(encoding="utf-8"))
             self.start_step = int(state["step"])
-        self.model = build_model(cfg, ds, vq, ckpt, self.env)
+        self.init = Path(init) if init is not None else None
+        self.model = build_model(cfg, ds, vq, ckpt, self.env, init=self.init)
         self.cfg = cfg
         m = self.model
         self.z_loss_weight = m.config.z_loss_weight
@@ -480,6 +500,8 @@ class Trainer:
             self.model.save_pretrained(final)
             (final / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n", encoding="utf-8")
             summary_row = {"steps": cfg.steps, "world_size": env.world_size, "rank_param_max_abs_diff": divergence}
+            if self.init is not None:
+                summary_row["init"] = str(self.init)
             (final / SUMMARY_FILE).write_text(json.dumps(summary_row, indent=2) + "\n", encoding="utf-8")
             log.info("lm: final model in %s", final)
         barrier(env)
@@ -534,6 +556,6 @@ def plan_l2(logits: torch.Tensor, seq: TokenSequence, builder) -> np.ndarray | N
 
 def train_lm(cfg: LMTrainConfig, data: str | Path, out: str | Path, vq: str | Path | None = None,
              eval_data: str | Path | None = None, resume: str | Path | None = None,
-             env: DistEnv | None = None) -> Path:
-    """Train (or resume) a world model; returns the final model folder (`out/model`)."""
-    return Trainer(cfg, data, out, vq, eval_data, resume, env).run()
+             env: DistEnv | None = None, init: str | Path | None = None) -> Path:
+    """Train (or resume, or fine-tune from `init`'s weights) a world model; returns the final model folder."""
+    return Trainer(cfg, data, out, vq, eval_data, resume, env, init).run()

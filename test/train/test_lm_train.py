@@ -108,3 +108,26 @@ def test_unknown_keys_bad_batches_and_empty_data_are_clear_errors(shards, vq_dir
     write_shards([], tmp_path / "empty")
     with pytest.raises(UserError, match="holds no episodes"):
         Trainer(_cfg(), tmp_path / "empty", tmp_path / "g", vq=vq_dir, env=DistEnv())
+
+
+def test_init_fine_tunes_from_a_saved_model(shards, vq_dir, tmp_path):
+    base = train_lm(_cfg(steps=2), shards["train"], tmp_path / "base", vq=vq_dir, env=DistEnv())
+    env = DistEnv()
+    ft = Trainer(_cfg(steps=2), shards["train"], tmp_path / "ft", init=base, env=env)
+    saved = DoeWorldModel.from_pretrained(base, prefill_dtype=None, decode_weights=None)
+    assert ft.start_step == 0 and not ft.opt.state  # a fresh optimizer and schedule
+    assert ft.model.text.tokenizer.to_str() == saved.text.tokenizer.to_str()  # the model's BPE, not a new one
+    start = {k: v.clone() for k, v in ft.model.transformer.state_dict().items()}
+    want = saved.transformer.state_dict()
+    assert start.keys() == want.keys() and all(torch.equal(start[k], want[k]) for k in start)
+    final = ft.run()
+    moved = load_file(final / "model.safetensors")
+    assert any(not torch.equal(moved[k], load_file(base / "model.safetensors")[k]) for k in moved)
+    assert json.loads((final / "train_summary.json").read_text())["init"] == str(base)
+
+    with pytest.raises(UserError, match=r"init: .* is not a saved model folder"):
+        Trainer(_cfg(), shards["train"], tmp_path / "x", init=tmp_path / "nothing", env=env)
+    with pytest.raises(UserError, match=r"transformer\.hidden_size is 64 there.*expects 32"):
+        Trainer(_cfg(transformer={"hidden_size": 32}), shards["train"], tmp_path / "y", init=base, env=env)
+    with pytest.raises(UserError, match="not both"):
+        Trainer(_cfg(), shards["train"], tmp_path / "z", init=base, resume=tmp_path / "ft", env=env)
