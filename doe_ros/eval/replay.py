@@ -9,7 +9,7 @@ ground truth the bag has (data layer `read_episode`):
 - planning: every L2 / collision convention of `PlanningAccumulator` vs `/doe/gt/plan` and the agents of
   `/doe/gt/objects`, beside the constant-velocity baseline from the bag's odometry;
 - description: captions (BLEU/ROUGE-L/CIDEr-D/METEOR) vs `/doe/gt/description`, and fact accuracy of
-  `narrator.parse_facts` vs the frame facts;
+  `narrator.parse_facts` (as `eval vqa` reads them: `dataset.stated_facts`) vs the frame facts;
 - imagined frames: PSNR/SSIM at +0.5 s and +1.5 s vs the bag's frames at those stamps, beside
   copy-last-frame.
 
@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from doe_ros.errors import UserError
+from doe_ros.eval.dataset import DESCRIPTION_FACTS, stated_facts
 
 CAMERA_TOPICS = ("/camera/front/image_raw", "/camera/front/image_raw/compressed")
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -39,7 +40,6 @@ TOPICS = {"description": "/doe/description", "plan": "/doe/plan", "markers": "/d
 RECORDED = (*TOPICS.values(), "/diagnostics")
 IMAGINE_STEPS = (1, 3)         # +0.5 s and +1.5 s
 HORIZON = max(IMAGINE_STEPS)   # frames the predictor imagines per input
-DESCRIPTION_FACTS = ("lane_index", "lead_present", "lead_distance", "lead_rel_speed")
 CAPTION_KEYS = ("BLEU-1", "BLEU-2", "BLEU-3", "BLEU-4", "ROUGE-L", "CIDEr-D", "METEOR")
 RECORDER_READY_S = 15.0
 SETTLE_S = 10.0                # how long the recorder may lag behind the nodes' last publish
@@ -272,7 +272,6 @@ def score(episode, alignment, metrics: Metrics, meteor: bool) -> dict:
     from doe_ros.eval.metrics.facts import DEFAULT_FACTS
     from doe_ros.eval.metrics.planning import l2_errors
     from doe_ros.model.image import fit_image
-    from doe_ros.world.narrator import parse_facts
 
     samples = {s.stamp_ns: s for s in episode.samples}
     detail: dict = {"l2_per_frame": {}}
@@ -312,7 +311,7 @@ def score(episode, alignment, metrics: Metrics, meteor: bool) -> dict:
         specs = [s for s in DEFAULT_FACTS if s.key in DESCRIPTION_FACTS]
         truth = [samples[k].facts for k in pairs]
         if any(any(t.get(s.key) is not None for s in specs) for t in truth):
-            facts = fact_accuracy([parse_facts(t) for t, _ in pairs.values()], truth, specs)
+            facts = fact_accuracy([stated_facts(t) for t, _ in pairs.values()], truth, specs)
             metrics.set("description", {"fact_accuracy": facts["overall"],
                                         **{f"fact_{k}": v["accuracy"] for k, v in facts["per_fact"].items()}})
             metrics.explain("description", "the ground truth never states this fact in the evaluated frames")
