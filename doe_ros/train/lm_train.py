@@ -223,14 +223,13 @@ def text_from_rank0(ds, config: DoeConfig, env: DistEnv) -> TextTokenizer:
                          action_cfg=config.action)
 
 
-def load_init_model(path: str | Path) -> DoeWorldModel:
-    """The weights a fine-tuning run starts from: a saved model folder; a clear UserError when it is not one."""
+def resolve_init(path: str | Path) -> Path:
+    """The saved model folder a fine-tuning run starts from; a clear UserError when it is not one."""
     path = Path(path)
     if not (path / "config.json").is_file():
         raise UserError(f"init: {path} is not a saved model folder (no config.json); expected a folder written "
                         f"by save_pretrained, e.g. models/doe_builtin or a training run's model/")
-    return DoeWorldModel.from_pretrained(path, device="cpu", prefill_dtype=None,  # trains exact
-                                         decode_weights=None)
+    return path
 
 
 def build_model(cfg: LMTrainConfig, ds, vq_dir: str | Path | None, resume: Path | None,
@@ -239,8 +238,8 @@ def build_model(cfg: LMTrainConfig, ds, vq_dir: str | Path | None, resume: Path 
     saved model (`init`), architecture-checked against the run's config."""
     start = resume if resume is not None else init
     if start is not None:
-        model = load_init_model(start) if resume is None else DoeWorldModel.from_pretrained(
-            start, device="cpu", prefill_dtype=None, decode_weights=None)
+        model = DoeWorldModel.from_pretrained(start, device="cpu", prefill_dtype=None,  # trains exact
+                                              decode_weights=None)
         vq = VQGAN.from_pretrained(vq_dir) if vq_dir is not None else model.vq
         expected = cfg.doe_config(vq)
         check_architecture(expected, model.config, start)
@@ -308,7 +307,7 @@ class Trainer:
         if ckpt is not None:
             state = json.loads((ckpt / STATE_FILE).read_text(encoding="utf-8"))
             self.start_step = int(state["step"])
-        self.init = Path(init) if init is not None else None
+        self.init = resolve_init(init) if init is not None else None
         self.model = build_model(cfg, ds, vq, ckpt, self.env, init=self.init)
         self.cfg = cfg
         m = self.model
