@@ -37,21 +37,15 @@ class RosHandle:
         from rclpy.context import Context
         from rclpy.executors import MultiThreadedExecutor
 
+        from doe_ros.ros.env import SpinThread
+
         self.rclpy = rclpy
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain)
         self.executor = MultiThreadedExecutor(num_threads=4, context=self.context)
         self.nodes = []
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        from rclpy.executors import ExternalShutdownException
-
-        try:
-            self.executor.spin()
-        except ExternalShutdownException:
-            pass
+        self._spinner = SpinThread(self.executor, "test-spin")
+        self._spinner.start()
 
     def node(self, name: str, **kwargs):
         from rclpy.node import Node
@@ -66,9 +60,8 @@ class RosHandle:
         return node
 
     def close(self) -> None:
-        # Order matters (reference/ros2_conventions.md): executor, spin thread, nodes, context.
-        self.executor.shutdown()
-        self._thread.join(5)
+        # Order matters (reference/ros2_conventions.md): spin thread and executor, nodes, context.
+        self._spinner.stop()
         for n in self.nodes:
             n.destroy_node()
         self.rclpy.try_shutdown(context=self.context)

@@ -28,6 +28,7 @@ from rclpy.signals import SignalHandlerOptions
 
 from doe_ros.errors import UserError
 from doe_ros.ros.camera_node import CameraNode
+from doe_ros.ros.env import SPIN_POLL_S  # how often the spin loop looks at the stop flag of SIGINT/SIGTERM
 from doe_ros.ros.perception import PerceptionNode
 from doe_ros.ros.planner import PlannerNode
 from doe_ros.ros.predictor import PredictorNode
@@ -36,7 +37,6 @@ NODE_CLASSES: tuple[type[CameraNode], ...] = (PerceptionNode, PlannerNode, Predi
 # Several nodes: one executor thread per node plus two, so that the callbacks of one node never wait for
 # another's (their inference runs on the nodes' own worker threads, not in callbacks).
 SPARE_THREADS = 2
-SPIN_POLL_S = 0.1  # how often the spin loop looks at the stop flag set by SIGINT/SIGTERM
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 

@@ -215,7 +215,7 @@ def _run_ros(bag: Path, model: Path, out: Path, args: argparse.Namespace) -> int
     import rclpy
     from nav_msgs.msg import Path as PathMsg
     from rclpy.context import Context
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import MultiThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
@@ -227,6 +227,7 @@ def _run_ros(bag: Path, model: Path, out: Path, args: argparse.Namespace) -> int
     from doe_ros.ros.bringup import create_nodes, executor_threads
     from doe_ros.ros.camera_node import OUTPUT_QOS
     from doe_ros.ros.convert import quaternion_to_yaw, time_to_ns
+    from doe_ros.ros.env import SpinThread
     from doe_ros.ros.image_conv import compressed_to_rgb, image_to_rgb
 
     context = Context()
@@ -236,13 +237,7 @@ def _run_ros(bag: Path, model: Path, out: Path, args: argparse.Namespace) -> int
     demo = Node("doe_demo", context=context)
     executor.add_node(demo)
 
-    def spin() -> None:
-        try:
-            executor.spin()
-        except ExternalShutdownException:
-            pass
-
-    thread = threading.Thread(target=spin, name="demo-spin", daemon=True)
+    spinner = SpinThread(executor, "demo-spin")
     recorder = None
     outputs = Outputs()
     code = 0
@@ -293,7 +288,7 @@ def _run_ros(bag: Path, model: Path, out: Path, args: argparse.Namespace) -> int
         demo.create_subscription(PathMsg, "/doe/plan", on_plan, OUTPUT_QOS)
         demo.create_subscription(MarkerArray, "/doe/plan_markers", on_markers, OUTPUT_QOS)
         demo.create_subscription(Image, "/doe/imagined/image", on_imagined, OUTPUT_QOS)
-        thread.start()
+        spinner.start()
         recorder = BagRecorder(demo, out / "outputs", list(OUTPUT_TOPICS)).start()
         if not recorder.wait_ready(RECORDER_READY_S):
             raise UserError(f"recorder did not find the output topics {recorder.missing} within {RECORDER_READY_S} s")
@@ -331,9 +326,7 @@ def _run_ros(bag: Path, model: Path, out: Path, args: argparse.Namespace) -> int
     finally:
         if recorder is not None:
             recorder.stop()
-        executor.shutdown()
-        if thread.is_alive():
-            thread.join(5)
+        spinner.stop()
         for node in nodes:
             node.destroy_node()
         demo.destroy_node()

@@ -18,6 +18,8 @@ from typing import Any
 # How often a waiting main thread wakes up; Python only runs signal handlers between bytecodes, so a
 # bounded wait keeps Ctrl-C responsive.
 _WAIT_SLICE_S = 0.1
+# How often a spin loop looks at its stop flag between `spin_once` calls.
+SPIN_POLL_S = 0.1
 
 
 def prepare_ros_environment() -> None:
@@ -54,6 +56,42 @@ def _same_path(a: str, b: Path) -> bool:
         return False
 
 
+class SpinThread:
+    """Spins an executor in a daemon thread; `stop()` ends the loop, joins the thread, then shuts the executor down.
+
+    Shutting an executor down while another thread is inside `spin()` races with its wait-set construction
+    (rclpy issue #968, open: the spin thread dies with "'NoneType' object has no attribute 'handle'" when the
+    executor's guard condition is destroyed under it). Here the executor is only shut down once nothing
+    spins it, which keeps the shutdown order of reference/ros2_conventions.md (executor, spin thread, nodes,
+    context) without the race.
+    """
+
+    def __init__(self, executor: Any, name: str):
+        self.executor = executor
+        self._halt = threading.Event()
+        self._thread = threading.Thread(target=self._spin, name=name, daemon=True)
+
+    def _spin(self) -> None:
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            while not self._halt.is_set() and self.executor.context.ok():
+                self.executor.spin_once(timeout_sec=SPIN_POLL_S)
+        except ExternalShutdownException:
+            pass
+
+    def start(self) -> None:
+        """Start spinning (once)."""
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Leave the spin loop, join the thread (at most `timeout` s), shut the executor down."""
+        self._halt.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout)
+        self.executor.shutdown()
+
+
 class RosProcess:
     """One rclpy context + node + spinning executor for a CLI tool; use as a context manager.
 
@@ -76,18 +114,10 @@ class RosProcess:
         self.node = Node(node_name, context=self.context)
         self.executor = MultiThreadedExecutor(num_threads=num_threads, context=self.context)
         self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, name=f"{node_name}-spin", daemon=True)
+        self._spinner = SpinThread(self.executor, f"{node_name}-spin")
         self._old_handlers: dict[int, Any] = {}
         self._adopted: list[Any] = []
         self._closed = False
-
-    def _spin(self) -> None:
-        from rclpy.executors import ExternalShutdownException
-
-        try:
-            self.executor.spin()
-        except ExternalShutdownException:
-            pass
 
     def _on_signal(self, signum: int, frame: object) -> None:
         self.stop.set()
@@ -96,7 +126,7 @@ class RosProcess:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 self._old_handlers[sig] = signal.signal(sig, self._on_signal)
-        self._thread.start()
+        self._spinner.start()
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -128,9 +158,7 @@ class RosProcess:
         if self._closed:
             return
         self._closed = True
-        self.executor.shutdown()
-        if self._thread.is_alive():
-            self._thread.join(5)
+        self._spinner.stop()
         for node in reversed(self._adopted):
             node.destroy_node()
         self.node.destroy_node()
