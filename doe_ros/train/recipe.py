@@ -5,7 +5,12 @@
    (seeds of `heldout-v1`) for periodic evaluation.
 2. Train the VQ tokenizer on the training frames.
 3. Tokenize every frame once (cached next to the shards) and train the world model.
-4. Save the final model to `OUT/doe_builtin` (weights in fp16) with this recipe's config.
+4. Optionally (`finetune_episodes` > 0; the `full` preset does) fine-tune it on new episodes: generate
+   training episodes of seeds the first stage never saw (from `finetune_seed`), then train from the
+   stage-1 model saved in fp16 (`WORK/stage1`, as `doe-ros train lm --init` would) under `finetune`'s
+   shorter schedule. New episodes raise the description facts where more steps on the old ones do not
+   (MODEL.md, "What the frames hold").
+5. Save the final model to `OUT/doe_builtin` (weights in fp16) with this recipe's config.
 
 Every stage skips work that is already done (complete shards, a trained VQ with the same config, LM
 checkpoints to resume from), so an interrupted run continues where it stopped. Under torchrun, rank 0
@@ -57,6 +62,17 @@ class RecipeConfig:
     workers: int = 2
     vq: VQTrainConfig = field(default_factory=VQTrainConfig)
     lm: LMTrainConfig = field(default_factory=LMTrainConfig)
+    finetune_episodes: int = 0      # per scenario, for the fine-tune stage (0: no fine-tune stage)
+    finetune_seed: int = 100        # first seed of the fine-tune episodes; must not overlap the stage-1 seeds
+    finetune: LMTrainConfig = field(default_factory=LMTrainConfig)
+
+    def __post_init__(self) -> None:
+        if self.finetune_episodes > 0 and self.finetune_seed < self.train_seed + self.train_episodes \
+                and self.train_seed < self.finetune_seed + self.finetune_episodes:
+            raise UserError(f"recipe config: finetune seeds {self.finetune_seed}.."
+                            f"{self.finetune_seed + self.finetune_episodes - 1} overlap the training seeds "
+                            f"{self.train_seed}..{self.train_seed + self.train_episodes - 1}; the fine-tune "
+                            f"stage is for episodes the first stage never saw")
 
     def to_dict(self) -> dict:
         """Nested plain dict."""
@@ -64,28 +80,37 @@ class RecipeConfig:
 
     @classmethod
     def preset(cls, scale: str) -> RecipeConfig:
-        """`small`: a sanity run of every stage (about 1.5 h on one shared CPU core); `full`: the shipped budget."""
+        """`small`: a sanity run of every stage (about 1.5 h on one shared CPU core before the fine-tune stage was
+        added); `full`: the shipped budget."""
         if scale == "small":
+            lm = LMTrainConfig(steps=100, global_batch=8, micro_batch=4,
+                               optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=20),
+                               eval_every=50, eval_examples=32, save_every=50, log_every=10)
             return cls(scale="small", train_episodes=2, heldout_episodes=1,
                        vq=VQTrainConfig(steps=200, batch_size=8, warmup_steps=20, dead_code_steps=50,
                                         log_every=10, save_every=100),
-                       lm=LMTrainConfig(steps=100, global_batch=8, micro_batch=4,
-                                        optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=20),
-                                        eval_every=50, eval_examples=32, save_every=50, log_every=10))
-        if scale == "full":  # the shipped model: about 3 h on 2 CPU cores under torchrun (MODEL.md)
+                       lm=lm, finetune_episodes=1,
+                       finetune=replace(lm, steps=50, optim=OptimConfig(lr=3e-4, min_lr=3e-5, warmup_steps=5,
+                                                                        total_steps=50)))
+        if scale == "full":  # the shipped model: about 3 h 45 min on 2 CPU cores under torchrun (MODEL.md)
+            # trained to 1800 steps first, then resumed on to 3600 under the longer cosine
+            lm = LMTrainConfig(steps=3600, global_batch=8, micro_batch=1,
+                               optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=100,
+                                                 total_steps=3600, extended_from=(1800,)),
+                               # context frames' plan blocks labelled too: obs -> plan on every
+                               # frame of every example, the planner's text-free path (paper eq. 6)
+                               data=DataConfig(mix=TaskMix(describe=0.3, qa=0.15, counterfactual=0.1,
+                                                           plan=0.25, imagine=0.2),
+                                               label_history=True),
+                               eval_every=250, eval_examples=32, save_every=250, log_every=10)
             return cls(scale="full", train_episodes=100, heldout_episodes=10,
                        vq=VQTrainConfig(steps=1500, batch_size=8, lr=5e-4, min_lr=5e-5, warmup_steps=50,
                                         dead_code_steps=100, log_every=25, save_every=500),
-                       # trained to 1800 steps first, then resumed on to 3600 under the longer cosine
-                       lm=LMTrainConfig(steps=3600, global_batch=8, micro_batch=1,
-                                        optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=100,
-                                                          total_steps=3600, extended_from=(1800,)),
-                                        # context frames' plan blocks labelled too: obs -> plan on every
-                                        # frame of every example, the planner's text-free path (paper eq. 6)
-                                        data=DataConfig(mix=TaskMix(describe=0.3, qa=0.15, counterfactual=0.1,
-                                                                    plan=0.25, imagine=0.2),
-                                                        label_history=True),
-                                        eval_every=250, eval_examples=32, save_every=250, log_every=10))
+                       lm=lm,
+                       # the same task mix on 100 new episodes per scenario, at a tenth of the peak rate
+                       finetune_episodes=100, finetune_seed=100,
+                       finetune=replace(lm, steps=600, optim=OptimConfig(lr=3e-4, min_lr=3e-5, warmup_steps=20,
+                                                                         total_steps=600)))
         raise UserError(f"--scale {scale!r}: expected one of {SCALES}")
 
     @classmethod
@@ -96,22 +121,26 @@ class RecipeConfig:
         base = base or cls.preset(d.get("scale", "small"))
         if "vq" in d:
             d["vq"] = VQTrainConfig.from_dict({**base.vq.to_dict(), **d["vq"]})
-        if "lm" in d:
-            lm = base.lm.to_dict()
-            for key, value in d["lm"].items():
-                lm[key] = {**lm[key], **value} if isinstance(value, dict) and isinstance(lm.get(key), dict) else value
-            d["lm"] = LMTrainConfig.from_dict(lm)
+        for stage in ("lm", "finetune"):
+            if stage in d:
+                lm = getattr(base, stage).to_dict()
+                for key, value in d[stage].items():
+                    lm[key] = {**lm[key], **value} if isinstance(value, dict) and isinstance(lm.get(key), dict) \
+                        else value
+                d[stage] = LMTrainConfig.from_dict(lm)
         if "scenarios" in d:
             d["scenarios"] = tuple(d["scenarios"])
         return replace(base, **d)
 
     def on_device(self, device: str) -> RecipeConfig:
-        """The same recipe with both trainers on `device`."""
-        return replace(self, vq=replace(self.vq, device=device), lm=replace(self.lm, device=device))
+        """The same recipe with every trainer on `device`."""
+        return replace(self, vq=replace(self.vq, device=device), lm=replace(self.lm, device=device),
+                       finetune=replace(self.finetune, device=device))
 
 
-def _generate(out: Path, cfg: RecipeConfig, split: str) -> Path:
-    """Shards of `split` via `doe-ros world --format shards` (skipped when complete ones exist)."""
+def _generate(out: Path, cfg: RecipeConfig, split: str, episodes: int, seed: int) -> Path:
+    """`episodes` per scenario of `split` from `seed` via `doe-ros world --format shards` (skipped when
+    complete shards exist)."""
     from doe_ros.data import generate
 
     if (out / MANIFEST).is_file():
@@ -119,8 +148,6 @@ def _generate(out: Path, cfg: RecipeConfig, split: str) -> Path:
         return out
     if out.exists():  # an interrupted generation: its shards are incomplete
         shutil.rmtree(out)
-    episodes = cfg.train_episodes if split == "train" else cfg.heldout_episodes
-    seed = cfg.train_seed if split == "train" else HELDOUT_SPLIT.first_seed
     args = argparse.Namespace(scenario=list(cfg.scenarios), episodes=episodes, seed=seed, out=out, format="shards",
                               workers=cfg.workers, split=split, frames=cfg.frames, image_size=cfg.image_size,
                               shard_size=1000, no_compress=False)
@@ -145,6 +172,31 @@ def _logged_steps(csv_path: Path) -> int:
     return int(lines[-1].split(",")[0]) if len(lines) > 1 else 0
 
 
+def _latest(run_dir: Path) -> Path | None:
+    """`run_dir` when it holds a checkpoint to resume from."""
+    return run_dir if (run_dir / LATEST_FILE).is_file() else None
+
+
+def _save_fp16(model_dir: Path, target: Path) -> None:
+    """`model_dir` re-saved to `target` in fp16 (half the size on disk; every load on the CPU runs it in fp32)."""
+    if target.exists():
+        shutil.rmtree(target)
+    DoeWorldModel.from_pretrained(model_dir, device="cpu").save_pretrained(target, dtype=torch.float16)
+
+
+def _finetune(work: Path, stage1: Path, cfg: RecipeConfig, eval_data: Path | None, env: DistEnv) -> Path:
+    """The fine-tune stage: new episodes, then training from the stage-1 model in fp16; returns its final model."""
+    data_dir, init = work / "data" / "finetune", work / "stage1"
+    if env.is_main:
+        _generate(data_dir, cfg, "train", cfg.finetune_episodes, cfg.finetune_seed)
+        _save_fp16(stage1, init)  # the stage-1 model as it would ship; `train lm --init` of that folder
+    barrier(env)
+    run_dir = work / "finetune"
+    resume = _latest(run_dir)
+    return train_lm(cfg.finetune, data_dir, run_dir, resume=resume, init=None if resume else init,
+                    eval_data=eval_data, env=env)
+
+
 def run_recipe(out: str | Path, cfg: RecipeConfig, env: DistEnv | None = None) -> Path:
     """Run every stage; returns `OUT/doe_builtin`."""
     env = env or init_distributed(cfg.lm.device)
@@ -154,9 +206,9 @@ def run_recipe(out: str | Path, cfg: RecipeConfig, env: DistEnv | None = None) -
     if env.is_main:
         work.mkdir(parents=True, exist_ok=True)
         (work / RECIPE_FILE).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n", encoding="utf-8")
-        _generate(train_dir, cfg, "train")
+        _generate(train_dir, cfg, "train", cfg.train_episodes, cfg.train_seed)
         if cfg.heldout_episodes > 0:
-            _generate(heldout_dir, cfg, "heldout")
+            _generate(heldout_dir, cfg, "heldout", cfg.heldout_episodes, HELDOUT_SPLIT.first_seed)
     barrier(env)
     vq_dir = work / "vq"
     if _vq_done(vq_dir, cfg.vq):
@@ -164,17 +216,15 @@ def run_recipe(out: str | Path, cfg: RecipeConfig, env: DistEnv | None = None) -
     else:
         train_vq(train_dir, vq_dir, cfg.vq, env)
     barrier(env)
+    eval_data = heldout_dir if cfg.heldout_episodes > 0 else None
     lm_dir = work / "lm"
-    resume = lm_dir if (lm_dir / LATEST_FILE).is_file() else None
-    final = train_lm(cfg.lm, train_dir, lm_dir, vq=vq_dir, resume=resume,
-                     eval_data=heldout_dir if cfg.heldout_episodes > 0 else None, env=env)
+    final = train_lm(cfg.lm, train_dir, lm_dir, vq=vq_dir, resume=_latest(lm_dir), eval_data=eval_data, env=env)
+    if cfg.finetune_episodes > 0:
+        final = _finetune(work, final, cfg, eval_data, env)
     target = out / MODEL_DIR
     if env.is_main:
         card = (target / CARD_FILE).read_text(encoding="utf-8") if (target / CARD_FILE).is_file() else None
-        if target.exists():
-            shutil.rmtree(target)
-        # fp16 on disk halves the shipped folder; every load on the CPU runs it in fp32
-        DoeWorldModel.from_pretrained(final, device="cpu").save_pretrained(target, dtype=torch.float16)
+        _save_fp16(final, target)
         (target / RECIPE_FILE).write_text(json.dumps(cfg.to_dict(), indent=2) + "\n", encoding="utf-8")
         if card is not None:  # the model card documents the recipe; re-measure with its eval commands
             (target / CARD_FILE).write_text(card, encoding="utf-8")
