@@ -24,12 +24,16 @@ with its episode history (up to the model's `history_frames`, never across episo
   (`DoeWorldModel.next_frame_scores`): its likeliest code's match and the cross-entropy (nats per code), the
   one-step prediction without what free-running generation adds (its own earlier cells, guidance, sampling).
 
-Writes `metrics.json` (and `report.md` with plots) into --out and prints the headline numbers as JSON.
+Writes `metrics.json` (and `report.md` with plots) into --out and prints the headline numbers as JSON;
+vqa also writes `predictions.jsonl`, one line per sample: its generated description and action in words,
+each scored question with the model's answer, and their references (to read what the model said, e.g. two
+models side by side).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing
 import os
 import time
@@ -53,6 +57,8 @@ TEACHER_FORCED = ("teacher_forced_", "model_teacher_forced", ("code_match", "nll
 DESCRIPTION_FACTS = ("lane_index", "lane_count", "lead_present", "lead_distance", "lead_rel_speed")
 ACTION_FACTS = ("action",)      # stated by the action-in-words turn that follows the description
 CONFUSION_FACTS = ("action", "lane_count")  # exact-match facts whose confusion table the vqa report shows
+PREDICTIONS = "predictions"              # vqa: the per-sample outputs; written apart from metrics.json
+PREDICTIONS_FILE = "predictions.jsonl"
 # (and metrics.facts.LEAD_STATE: none / far / near, derived from the lead sentence)
 CHUNKS_PER_WORKER = 4           # work items per worker: a balanced pool without losing context reuse
 RANDOM_MODELS = {"random": "builtin", "random-builtin": "builtin", "random-tiny": "tiny"}
@@ -446,7 +452,16 @@ def _score_vqa(source: SampleSource, results: list[dict], cfg: EvalConfig) -> di
         out["reasons"]["counterfactual"] = "no counterfactual QA pairs among the evaluated ones"
     out["examples"] = [{"index": r["index"], "generated": r["description"],
                         "reference": source[r["index"]].description} for r in results[:5]]
+    out[PREDICTIONS] = [_prediction(source[r["index"]], r, cfg) for r in results]
     return out
+
+
+def _prediction(sample, result: dict, cfg: EvalConfig) -> dict:
+    """One line of predictions.jsonl: what the model generated for a sample, beside the references."""
+    qa = [{"kind": q.kind, "question": q.question, "answer": a, "reference": q.answer}
+          for q, a in zip(_qa_subset(sample, cfg.qa_per_sample), result["answers"])]
+    return {"index": int(result["index"]), "description": result["description"], "reference": sample.description,
+            "action_text": result.get("action_text", ""), "qa": qa}
 
 
 def _drop_per_sample(scores: dict) -> dict:
@@ -493,7 +508,12 @@ def write_report(metrics: dict, out: Path) -> Path:
     from doe_ros.eval.plots import bars_figure, horizon_figure
     from doe_ros.eval.report import MarkdownReport, write_json
 
+    predictions = metrics.get(PREDICTIONS)
+    metrics = {k: v for k, v in metrics.items() if k != PREDICTIONS}
     write_json(out / "metrics.json", metrics)
+    if predictions is not None:
+        with open(out / PREDICTIONS_FILE, "w", encoding="utf-8") as f:
+            f.writelines(json.dumps(p, ensure_ascii=False) + "\n" for p in predictions)
     rep = MarkdownReport(out, f"doe-ros eval {metrics['task']}")
     model = metrics["model"]
     forms = f" (prefill_dtype {model['prefill_dtype']}, decode_weights {model['decode_weights']})" \
@@ -547,6 +567,8 @@ def write_report(metrics: dict, out: Path) -> Path:
             cf = metrics["counterfactual"]
             rep.heading(cf["label"], 3)
             rep.table(["category", "AP", "AR"], [[c, v["ap"], v["ar"]] for c, v in cf["per_category"].items()])
+        if predictions is not None:
+            rep.text(f"Every sample's generated texts beside their references: `{PREDICTIONS_FILE}`.")
         if metrics.get("examples"):
             rep.heading("examples", 3)
             rep.table(["sample", "generated", "reference"],
@@ -619,8 +641,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate, write metrics.json + report.md, print the headline JSON."""
-    import json
-
     from doe_ros.eval.report import jsonable
 
     cfg = EvalConfig(task=args.task, data=args.data, nuscenes_info=args.nuscenes_info,

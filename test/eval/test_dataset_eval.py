@@ -9,7 +9,7 @@ import pytest
 
 from doe_ros.cli import main as cli_main
 from doe_ros.data.schema import Agent, EpisodeData, EpisodeMeta, Sample
-from doe_ros.data.shards import write_shards
+from doe_ros.data.shards import ShardDataset, write_shards
 from doe_ros.eval.dataset import EvalConfig, constant_velocity_baseline, evaluate, stated_facts, write_report
 from doe_ros.eval.metrics.facts import LEAD_STATE
 
@@ -148,6 +148,12 @@ def test_video_and_vqa_tasks_through_the_cli(shards, tmp_path, capsys):
     assert sum(conf["action"]["counts"]["speed_up"].values()) == 3
     assert "action: true (rows) vs stated (columns)" in (out / "report.md").read_text()
     assert vqa["answers"] is None and "answers" in vqa["reasons"]  # these samples carry no QA pairs
+    # every sample's generated texts, beside the references, in predictions.jsonl (not in metrics.json)
+    lines = [json.loads(x) for x in (out / "predictions.jsonl").read_text(encoding="utf-8").splitlines()]
+    data = ShardDataset(shards)
+    assert [p["index"] for p in lines] == [0, 1, 2] and "predictions" not in vqa
+    assert all(p["reference"] == data[p["index"]].description and isinstance(p["description"], str)
+               and isinstance(p["action_text"], str) and p["qa"] == [] for p in lines)
 
 
 def test_stated_facts_keep_the_lead_sentence_and_take_the_action_from_its_own_text():
