@@ -434,14 +434,16 @@ def _score_vqa(source: SampleSource, results: list[dict], cfg: EvalConfig) -> di
                                      if any(t.get(k) is not None for t in truth)}
     else:
         out["reasons"]["facts"] = "the data's facts hold none of " + ", ".join(keys)
-    answers, answer_refs, cf_pred, cf_ref = {}, {}, {}, {}
+    answers, answer_refs, cf_pred, cf_ref, predictions = {}, {}, {}, {}, []
     for r in results:
         s = source[r["index"]]
-        for j, (qa, answer) in enumerate(zip(_qa_subset(s, cfg.qa_per_sample), r["answers"])):
+        pairs = list(zip(_qa_subset(s, cfg.qa_per_sample), r["answers"]))
+        for j, (qa, answer) in enumerate(pairs):
             key = f"{r['index']}:{j}"
             answers[key], answer_refs[key] = answer, [qa.answer]
             if qa.kind == "counterfactual":
                 cf_pred[key], cf_ref[key] = answer, qa.label or qa.answer
+        predictions.append(_prediction(s, r, pairs))
     if answers:
         out["answers"] = _drop_per_sample(caption_scores(answers, answer_refs, meteor=cfg.meteor))
     else:
@@ -452,14 +454,13 @@ def _score_vqa(source: SampleSource, results: list[dict], cfg: EvalConfig) -> di
         out["reasons"]["counterfactual"] = "no counterfactual QA pairs among the evaluated ones"
     out["examples"] = [{"index": r["index"], "generated": r["description"],
                         "reference": source[r["index"]].description} for r in results[:5]]
-    out[PREDICTIONS] = [_prediction(source[r["index"]], r, cfg) for r in results]
+    out[PREDICTIONS] = predictions
     return out
 
 
-def _prediction(sample, result: dict, cfg: EvalConfig) -> dict:
+def _prediction(sample, result: dict, pairs: list) -> dict:
     """One line of predictions.jsonl: what the model generated for a sample, beside the references."""
-    qa = [{"kind": q.kind, "question": q.question, "answer": a, "reference": q.answer}
-          for q, a in zip(_qa_subset(sample, cfg.qa_per_sample), result["answers"])]
+    qa = [{"kind": q.kind, "question": q.question, "answer": a, "reference": q.answer} for q, a in pairs]
     return {"index": int(result["index"]), "description": result["description"], "reference": sample.description,
             "action_text": result.get("action_text", ""), "qa": qa}
 

@@ -92,7 +92,7 @@ class RecipeConfig:
                        lm=lm, finetune_episodes=1,
                        finetune=replace(lm, steps=50, optim=OptimConfig(lr=3e-4, min_lr=3e-5, warmup_steps=5,
                                                                         total_steps=50)))
-        if scale == "full":  # the shipped model: about 3 h 45 min on 2 CPU cores under torchrun (MODEL.md)
+        if scale == "full":  # the shipped model: about 4 h on 2 CPU cores under torchrun (MODEL.md)
             # trained to 1800 steps first, then resumed on to 3600 under the longer cosine
             lm = LMTrainConfig(steps=3600, global_batch=8, micro_batch=1,
                                optim=OptimConfig(lr=1e-3, min_lr=1e-4, warmup_steps=100,
@@ -107,7 +107,7 @@ class RecipeConfig:
                        vq=VQTrainConfig(steps=1500, batch_size=8, lr=5e-4, min_lr=5e-5, warmup_steps=50,
                                         dead_code_steps=100, log_every=25, save_every=500),
                        lm=lm,
-                       # the same task mix on 100 new episodes per scenario, at a tenth of the peak rate
+                       # the same task mix on 100 new episodes per scenario, at 0.3x stage 1's peak rate
                        finetune_episodes=100, finetune_seed=100,
                        finetune=replace(lm, steps=600, optim=OptimConfig(lr=3e-4, min_lr=3e-5, warmup_steps=20,
                                                                          total_steps=600)))
@@ -123,11 +123,11 @@ class RecipeConfig:
             d["vq"] = VQTrainConfig.from_dict({**base.vq.to_dict(), **d["vq"]})
         for stage in ("lm", "finetune"):
             if stage in d:
-                lm = getattr(base, stage).to_dict()
+                merged = getattr(base, stage).to_dict()
                 for key, value in d[stage].items():
-                    lm[key] = {**lm[key], **value} if isinstance(value, dict) and isinstance(lm.get(key), dict) \
-                        else value
-                d[stage] = LMTrainConfig.from_dict(lm)
+                    nested = isinstance(value, dict) and isinstance(merged.get(key), dict)
+                    merged[key] = {**merged[key], **value} if nested else value
+                d[stage] = LMTrainConfig.from_dict(merged)
         if "scenarios" in d:
             d["scenarios"] = tuple(d["scenarios"])
         return replace(base, **d)
@@ -186,13 +186,13 @@ def _save_fp16(model_dir: Path, target: Path) -> None:
 
 def _finetune(work: Path, stage1: Path, cfg: RecipeConfig, eval_data: Path | None, env: DistEnv) -> Path:
     """The fine-tune stage: new episodes, then training from the stage-1 model in fp16; returns its final model."""
-    data_dir, init = work / "data" / "finetune", work / "stage1"
+    data_dir, init, run_dir = work / "data" / "finetune", work / "stage1", work / "finetune"
+    resume = _latest(run_dir)  # a resumed fine-tune continues from its checkpoint: no init folder needed
     if env.is_main:
         _generate(data_dir, cfg, "train", cfg.finetune_episodes, cfg.finetune_seed)
-        _save_fp16(stage1, init)  # the stage-1 model as it would ship; `train lm --init` of that folder
+        if resume is None:
+            _save_fp16(stage1, init)  # the stage-1 model as it would ship; `train lm --init` of that folder
     barrier(env)
-    run_dir = work / "finetune"
-    resume = _latest(run_dir)
     return train_lm(cfg.finetune, data_dir, run_dir, resume=resume, init=None if resume else init,
                     eval_data=eval_data, env=env)
 

@@ -56,12 +56,14 @@ def test_builtin_command_runs_every_stage_then_reuses_them(tmp_path):
     (out / "doe_builtin" / "MODEL.md").write_text("the card\n")
 
     vq_stamp = (work / "vq" / "vq.safetensors").stat().st_mtime_ns
+    stage1_stamp = (work / "stage1" / "model.safetensors").stat().st_mtime_ns
     shard_stamp = (work / "data" / "train" / "manifest.json").stat().st_mtime_ns
     assert main(["train", "builtin", "--out", str(out), "--device", "cpu", "--config", str(cfg_file)]) == 0
     assert (work / "vq" / "vq.safetensors").stat().st_mtime_ns == vq_stamp
     assert (work / "data" / "train" / "manifest.json").stat().st_mtime_ns == shard_stamp
     assert (work / "lm" / "train_log.csv").read_text().count("\n") == 3  # resumed at step 2: no new steps
     assert (work / "finetune" / "train_log.csv").read_text().count("\n") == 3
+    assert (work / "stage1" / "model.safetensors").stat().st_mtime_ns == stage1_stamp  # resumed: not re-saved
     assert (out / "doe_builtin" / "MODEL.md").read_text() == "the card\n"  # the card survives a re-run
 
 
