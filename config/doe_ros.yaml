@@ -23,7 +23,8 @@
     diagnostic_updater:
       period: 1.0                  # s between /diagnostics messages
     # Decoding defaults come from the checkpoint (config.json "sampling"); set any of these to override:
-    # text.temperature / text.top_k / text.draft (descriptions), answer.temperature / answer.top_k,
+    # text.temperature / text.top_k / text.draft (descriptions), answer.temperature / answer.top_k /
+    # answer.frames (perception: the newest frames an answer sees),
     # action.temperature / action.top_k (the action in words of a reasoned plan: planner, predictor),
     # image.temperature / image.top_k / image.cfg_scale / image.frames (predictor: the newest frames imagination
     # sees), plan.top_p (planner: the nucleus mass of each plan value's mean) / plan.draft (planner: waypoint 1

@@ -76,10 +76,14 @@ class SamplingConfig:
     # imagination sees only the newest `imagine_frames` frames, encoded afresh from BOS as the imagine task's
     # training examples hold them (0: the whole live context of history_frames)
     imagine_frames: int = 0
+    # answers see only the newest `answer_frames` frames (then the frame's description and the question),
+    # encoded afresh from BOS as the QA tasks' training examples hold them (0: the whole live context)
+    answer_frames: int = 0
 
     def __post_init__(self) -> None:
-        if self.imagine_frames < 0:
-            raise ValueError(f"sampling.imagine_frames must be >= 0 (0: every history frame), got {self.imagine_frames}")
+        for name in ("imagine_frames", "answer_frames"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"sampling.{name} must be >= 0 (0: every history frame), got {getattr(self, name)}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict for config.json."""
@@ -196,8 +200,12 @@ class DoeConfig:
             # imagination on the newest 2 frames, as the imagine task trains (TaskFrames.imagine 3: 2 context
             # frames + the drawn one); chosen on val-v1: +0.5 s PSNR 21.2 vs 20.6 dB on the 5 history frames;
             # guidance 2.0 (Lumina-mGPT's 3.0 before), chosen on val-v1 with 2 frames: 21.38 vs 21.11 dB
+            # answers on the newest frame, as the QA tasks train (TaskFrames.qa / counterfactual 1); chosen on
+            # val-v1: counterfactual keyword AP / AR 0.74 / 0.43 vs 0.35 / 0.30 on the 5 history frames, 336 vs 291
+            # of 338 answers one of the narrator's sentences (2 frames: 0.34 / 0.34)
             sampling=SamplingConfig(image_top_k=64, cfg_scale=2.0, plan_value_mean=True, plan_top_p=0.3,
-                                    answer_temperature=0.0, action_temperature=0.0, imagine_frames=2),
+                                    answer_temperature=0.0, action_temperature=0.0, imagine_frames=2,
+                                    answer_frames=1),
         )
 
     @classmethod

@@ -323,17 +323,26 @@ class DoeWorldModel:
         return self._text_task("describe", frames, self._description)
 
     def answer(self, frames: Sequence[Frame], question: str) -> str:
-        """Visual QA about the latest frame (after its description, as in Doe-1's QA turns)."""
+        """Visual QA about the latest frame (after its description, as in Doe-1's QA turns). With
+        `sampling.answer_frames` the answer sees only the newest frames, encoded afresh (`_fresh_context`),
+        then the description made in the live context."""
         if not isinstance(question, str) or not question.strip():
             raise ValueError(f"question: expected a non-empty str, got {question!r}")
         question = question.strip()
 
         def qa_turn(entry: FrameEntry, stats: CallStats) -> list[int]:
-            self._description(entry, stats)
-            logits = self._feed_task(self.builder.encode_text(question) + [self.layout.sep], stats)
             s = self.config.sampling
+            turn = self.builder.encode_text(question) + [self.layout.sep]
+            cache = self.stream.cache
+            fresh = self._fresh_context(s.answer_frames)
+            if fresh is None or entry.description_ids is None:
+                self._description(entry, stats)  # at the live tip, where the frame's description is made
+            if fresh is not None:  # the newest frames afresh, the description, then the question
+                cache, ids = fresh
+                turn = ids + self.builder.prompt_ids(self.config.prompts.describe) + entry.description_ids + turn
+            logits = self._feed_task(turn, stats, cache)
             return self._generate_text(logits, SampleSpec(s.answer_temperature, s.answer_top_k), entry,
-                                       "answer:" + question, stats)
+                                       "answer:" + question, stats, cache)
 
         return self._text_task("answer", frames, qa_turn)
 
@@ -443,15 +452,22 @@ class DoeWorldModel:
     def _imagine_context(self) -> tuple[KVCache, list[int]]:
         """(cache, ids still to feed into it) that imagination starts from, ending with the live context's last
         image (call under the lock; feed the ids outside it). A fork of the live context (the what-if leaves it
-        untouched), or, when `sampling.imagine_frames` keeps fewer frames than it holds, a new cache for those
-        frames from BOS: the layout of the imagine task's training examples (the first kept frame under the
-        first-image prompt; the live context's kept frames were encoded after older ones)."""
+        untouched), or, when `sampling.imagine_frames` keeps fewer frames than it holds, `_fresh_context`."""
+        fresh = self._fresh_context(self.config.sampling.imagine_frames)
+        if fresh is not None:
+            return fresh
+        cache = self.stream.cache.fork()
+        cache.truncate(self.stream.image_end)  # the fork's tip: the image
+        return cache, []
+
+    def _fresh_context(self, n: int) -> tuple[KVCache, list[int]] | None:
+        """A new cache and the ids that encode the live context's newest `n` frames in it from BOS, up to the
+        last image: the layout of a task's training example of n frames (the first kept frame under the
+        first-image prompt, positions from 0; the live context's kept frames were encoded after older ones).
+        None when n is 0 or keeps every frame held. Call under the lock."""
         st = self.stream
-        n = self.config.sampling.imagine_frames
         if n <= 0 or n >= len(st.frames):
-            cache = st.cache.fork()
-            cache.truncate(st.image_end)  # the fork's tip: the image
-            return cache, []
+            return None
         b = self.builder
         ids = [self.layout.bos]
         kept = st.frames[-n:]
@@ -660,9 +676,10 @@ class DoeWorldModel:
         return ids + self.stream.plan_prefix
 
     # ------------------------------------------------------------------ task pieces (run at the tip)
-    def _feed_task(self, ids: list[int], stats: CallStats) -> torch.Tensor:
+    def _feed_task(self, ids: list[int], stats: CallStats, cache: KVCache | None = None) -> torch.Tensor:
+        """Feed `ids` at the tip of `cache` (default: the live context's); the logits after the last."""
         stats.tokens_prompt += len(ids)
-        return feed(self.transformer, self.stream.cache, ids)
+        return feed(self.transformer, self.stream.cache if cache is None else cache, ids)
 
     def _description(self, entry: FrameEntry, stats: CallStats) -> list[int]:
         """Feed the describe turn at the tip: the cached description, or a newly generated one."""
@@ -706,15 +723,17 @@ class DoeWorldModel:
         return entry.action_ids
 
     def _generate_text(self, logits: torch.Tensor, spec: SampleSpec, entry: FrameEntry, turn: str,
-                       stats: CallStats) -> list[int]:
-        """One text turn at the cache tip (its SEP fed), drafted from the turn's last DRAFT_TEXTS texts when
-        `sampling.draft_text` (the same text either way); `turn` also seeds the generator."""
+                       stats: CallStats, cache: KVCache | None = None) -> list[int]:
+        """One text turn at the tip of `cache` (default: the live context's; its SEP fed), drafted from the
+        turn's last DRAFT_TEXTS texts when `sampling.draft_text` (the same text either way); `turn` also seeds
+        the generator."""
         s = self.config.sampling
         recent = self._last_text.pop(turn, [])
         self._last_text[turn] = recent  # the newest turn last: the oldest goes first
         while len(self._last_text) > DRAFT_TURNS:
             del self._last_text[next(iter(self._last_text))]
-        ids, _ = generate_text(self.transformer, self.stream.cache, logits, self.masks, spec, s.max_text_tokens,
+        ids, _ = generate_text(self.transformer, self.stream.cache if cache is None else cache, logits, self.masks,
+                               spec, s.max_text_tokens,
                                self._generator(entry, turn), drafts=recent if s.draft_text else ())
         stats.tokens_generated += len(ids)
         recent.append(ids)

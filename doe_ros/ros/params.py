@@ -106,6 +106,8 @@ SAMPLING_FIELDS: dict[str, list[tuple[str, str, tuple[float, float] | None, str]
     "answer": [
         ("temperature", "answer_temperature", (0.0, 2.0), "sampling temperature of answers (0 = greedy)"),
         ("top_k", "answer_top_k", (0, MAX_TOP_K), "top-k of answer tokens (0 = whole vocabulary)"),
+        ("frames", "answer_frames", (0, 16), "newest frames an answer sees (then the frame's description and the "
+         "question), encoded afresh from BOS as the QA tasks train (0 = every history frame)"),
     ],
     "action": [
         ("temperature", "action_temperature", (0.0, 2.0), "sampling temperature of the action in words before a "

@@ -539,3 +539,27 @@ def test_imagine_frames_encodes_the_newest_frames_afresh():
     assert torch.allclose(scores.logprob, base.next_frame_scores(frames[-2:], MOTION, mine[0]).logprob, atol=1e-5)
     with pytest.raises(ValueError, match="imagine_frames"):
         replace(short.config.sampling, imagine_frames=-1)
+
+
+def test_answer_frames_answers_on_the_newest_frames_afresh():
+    """sampling.answer_frames 1 on a 4-frame context answers as a model given only the newest frame and the
+    same description does (BOS, the first-image prompt, positions from 0: the QA tasks' training layout); the
+    description itself is made in the live context of all 4 frames, which is left as it was."""
+    frames = make_frames(4, seed=9)
+    question = "Is it safe to change lanes?"
+    short = DoeWorldModel.random_init(TINY, seed=5)
+    short.config = short.config.with_changes(sampling=replace(short.config.sampling, answer_frames=1))
+    base = DoeWorldModel.random_init(TINY, seed=5)
+    mine = short.answer(frames, question)
+    assert short.stream.stamps == [f.stamp_ns for f in frames]
+    description = short.stream.frames[-1].description_ids
+    assert short._text(description) == base.describe(frames)  # made on all 4 frames
+    base.reset()
+    base.describe(frames[-1:])
+    base.stream.frames[-1].description_ids = list(description)  # the 4-frame description, after 1 frame
+    assert base.answer(frames[-1:], question) == mine
+    base.reset()
+    assert base.answer(frames, question) != mine  # the whole context answers otherwise
+    assert short.answer(frames, question) == mine  # the description cached: the same answer
+    with pytest.raises(ValueError, match="answer_frames"):
+        replace(short.config.sampling, answer_frames=-1)

@@ -105,6 +105,12 @@ def test_predictor_ranges_and_valid_changes(ros, model_dir, loaded):
     assert node.diagnostics._timer.timer_period_ns == 2_000_000_000
 
 
+def test_perception_answer_frames(ros, model_dir, loaded):
+    node = ros.add(PerceptionNode(context=ros.context, parameter_overrides=_overrides(model_dir)))
+    assert not _set(node, "answer.frames", -1).successful
+    assert _set(node, "answer.frames", 1).successful and loaded.model.config.sampling.answer_frames == 1
+
+
 def test_bad_overrides_fail_node_creation_and_release_the_session(ros, model_dir, loaded):
     with pytest.raises(InvalidParameterValueException, match="plan_horizon"):
         PlannerNode(context=ros.context, parameter_overrides=_overrides(model_dir, plan_horizon=99))
