@@ -3,7 +3,7 @@
 Per optimizer step: the global batch is cut into micro-batches (distributed.GlobalBatchSampler), each rank
 runs its share with gradient accumulation (DDP syncs on the last one only), the loss is the sequence
 module's `doe_loss` (weighted CE with actions x5, plus z-loss 1e-5), then grad clipping and AdamW with a
-cosine schedule. bf16 autocast on CUDA, fp32 on CPU. Checkpoints are folders: the DoeWorldModel files
+cosine schedule. bf16 autocast on CUDA, fp32 on CPU (bf16 autocast there too with dtype bfloat16). Checkpoints are folders: the DoeWorldModel files
 (`save_pretrained`), `trainer_state.json` (step + the train config), `optimizer.pt` (tensors only,
 loaded with weights_only=True) and one `rng-rank{r}.pt` per rank. Resuming refuses a checkpoint whose
 architecture differs from the run's config and names the first differing field.
@@ -82,7 +82,9 @@ class LMTrainConfig:
     log_every: int = 10
     seed: int = 0
     device: str = "auto"
-    dtype: str = "auto"                    # auto: bf16 autocast on CUDA, fp32 on CPU
+    dtype: str = "auto"                    # auto: bf16 autocast on CUDA, fp32 on CPU; bfloat16: autocast on
+                                           # either (one process on this 2-vCPU Zen 4 VM: 1.35x the tokens/s of
+                                           # fp32; 2 DDP ranks there: no faster, the vCPUs share a core)
     threads: int = 0                       # intra-op CPU threads per process (0: torch's default); on a
                                            # shared CPU 1 thread per rank is often faster than 2
 
@@ -265,9 +267,12 @@ def build_model(cfg: LMTrainConfig, ds, vq_dir: str | Path | None, resume: Path 
 
 # ------------------------------------------------------------------------------------------ steps
 def autocast(env: DistEnv, dtype: str):
-    """bf16 autocast on CUDA (unless float32 is asked for); plain fp32 on CPU."""
+    """bf16 autocast on CUDA (unless float32 is asked for); on a CPU plain fp32 unless bfloat16 is asked for
+    (`auto` stays fp32 there: the shipped model's recipe trained so, and a CPU without native bf16 emulates it)."""
     if env.device.type == "cuda" and dtype in ("auto", "bfloat16"):
         return torch.autocast(device_type="cuda", dtype=torch.bfloat16)
+    if env.device.type == "cpu" and dtype == "bfloat16":
+        return torch.autocast(device_type="cpu", dtype=torch.bfloat16)
     return contextlib.nullcontext()
 
 

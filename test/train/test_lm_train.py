@@ -89,6 +89,18 @@ def test_resume_continues_bit_for_bit(shards, vq_dir, tmp_path):
         Trainer(cfg, shards["train"], tmp_path / "d", resume=straight, env=env)
 
 
+def test_bfloat16_on_the_cpu_autocasts(shards, vq_dir, tmp_path):
+    """dtype bfloat16 trains under bf16 autocast on a CPU too (it was fp32 there whatever was asked): the first
+    step's logged loss is the fp32 one up to bf16 rounding, not to the last digit; `auto` stays fp32 there."""
+    losses = {}
+    for dtype in ("float32", "bfloat16", "auto"):
+        trainer = Trainer(_cfg(steps=1, dtype=dtype), shards["train"], tmp_path / dtype, vq=vq_dir, env=DistEnv())
+        losses[dtype] = trainer.train_step(0)["sums"]["loss"]
+    assert losses["auto"] == losses["float32"]
+    assert losses["bfloat16"] != losses["float32"]
+    assert losses["bfloat16"] == pytest.approx(losses["float32"], rel=2e-2)
+
+
 def test_unknown_keys_bad_batches_and_empty_data_are_clear_errors(shards, vq_dir, tmp_path):
     with pytest.raises(UserError, match=r"unknown key\(s\) \['stepz'\]"):
         LMTrainConfig.from_dict({"stepz": 3})
