@@ -84,7 +84,7 @@ class LMTrainConfig:
     device: str = "auto"
     dtype: str = "auto"                    # auto: bf16 autocast on CUDA, fp32 on CPU; bfloat16: autocast on
                                            # either (one process on this 2-vCPU Zen 4 VM: 1.35x the tokens/s of
-                                           # fp32; 2 DDP ranks there: no faster, the vCPUs share a core)
+                                           # fp32; 2 DDP ranks there: no faster, README)
     threads: int = 0                       # intra-op CPU threads per process (0: torch's default); on a
                                            # shared CPU 1 thread per rank is often faster than 2
 
