@@ -4,8 +4,8 @@ Per optimizer step: the global batch is cut into micro-batches (distributed.Glob
 runs its share with gradient accumulation (DDP syncs on the last one only), the loss is the sequence
 module's `doe_loss` (weighted CE with actions x5, plus z-loss 1e-5), then grad clipping and AdamW with a
 cosine schedule. bf16 autocast on CUDA, fp32 on CPU (bf16 autocast there too with dtype bfloat16).
-Checkpoints are folders: the DoeWorldModel files (`save_pretrained`), `trainer_state.json` (step + the train config), `optimizer.pt` (tensors only,
-loaded with weights_only=True) and one `rng-rank{r}.pt` per rank. Resuming refuses a checkpoint whose
+Checkpoints are folders: the DoeWorldModel files (`save_pretrained`), `trainer_state.json` (step + the train
+config), `optimizer.pt` (tensors only, loaded with weights_only=True) and one `rng-rank{r}.pt` per rank. Resuming refuses a checkpoint whose
 architecture differs from the run's config and names the first differing field.
 
 Fine-tuning (`init`): a run may start from the weights of a saved model folder (`save_pretrained`, e.g. the
