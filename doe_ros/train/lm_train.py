@@ -181,13 +181,16 @@ def _optim(make, *args, **kwargs) -> OptimConfig:
 
 
 def save_checkpoint(run_dir: Path, model: DoeWorldModel, opt: torch.optim.Optimizer, step: int,
-                    cfg: LMTrainConfig, env: DistEnv) -> Path:
-    """Write checkpoint-<step> (model, optimizer, step, config, per-rank RNG) and point `latest` at it."""
+                    cfg: LMTrainConfig, env: DistEnv, init: str | None = None) -> Path:
+    """Write checkpoint-<step> (model, optimizer, step, config, per-rank RNG, the `init` folder a fine-tune
+    started from) and point `latest` at it."""
     folder = run_dir / f"checkpoint-{step:06d}"
     if env.is_main:
         model.save_pretrained(folder)
         torch.save(opt.state_dict(), folder / OPTIM_FILE)
         state = {"step": step, "world_size": env.world_size, "train_config": cfg.to_dict()}
+        if init is not None:
+            state["init"] = init
         (folder / STATE_FILE).write_text(json.dumps(state, indent=2) + "\n", encoding="utf-8")
     barrier(env)
     rng = {"torch": torch.get_rng_state()}
@@ -309,10 +312,13 @@ class Trainer:
             raise UserError("lm: give --resume (continue a run) or --init (start a run from a model's weights), "
                             "not both; a resumed fine-tuning run needs only --resume")
         self.start_step = 0
+        self.init = resolve_init(init) if init is not None else None
+        # the model folder the run's weights first came from: --init, or what the resumed checkpoint says
+        self.started_from = str(self.init) if self.init is not None else None
         if ckpt is not None:
             state = json.loads((ckpt / STATE_FILE).read_text(encoding="utf-8"))
             self.start_step = int(state["step"])
-        self.init = resolve_init(init) if init is not None else None
+            self.started_from = state.get("init")
         self.model = build_model(cfg, ds, vq, ckpt, self.env, init=self.init)
         self.cfg = cfg
         m = self.model
@@ -494,7 +500,7 @@ class Trainer:
             if self.eval_set is not None and ((cfg.eval_every and done % cfg.eval_every == 0) or last):
                 self.evaluate(done)
             if (cfg.save_every and done % cfg.save_every == 0) or last:
-                save_checkpoint(self.out, self.model, self.opt, done, cfg, env)
+                save_checkpoint(self.out, self.model, self.opt, done, cfg, env, init=self.started_from)
                 t0 = time.perf_counter()  # saving is not training time
         bar.close()
         divergence = self.rank_divergence()
@@ -504,8 +510,8 @@ class Trainer:
             self.model.save_pretrained(final)
             (final / "train_config.json").write_text(json.dumps(cfg.to_dict(), indent=2) + "\n", encoding="utf-8")
             summary_row = {"steps": cfg.steps, "world_size": env.world_size, "rank_param_max_abs_diff": divergence}
-            if self.init is not None:
-                summary_row["init"] = str(self.init)
+            if self.started_from is not None:
+                summary_row["init"] = self.started_from
             (final / SUMMARY_FILE).write_text(json.dumps(summary_row, indent=2) + "\n", encoding="utf-8")
             log.info("lm: final model in %s", final)
         barrier(env)

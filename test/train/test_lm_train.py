@@ -136,6 +136,11 @@ def test_init_fine_tunes_from_a_saved_model(shards, vq_dir, tmp_path):
     moved = load_file(final / "model.safetensors")
     assert any(not torch.equal(moved[k], load_file(base / "model.safetensors")[k]) for k in moved)
     assert json.loads((final / "train_summary.json").read_text())["init"] == str(base)
+    # resumed from its checkpoint (no --init then), the run still names the folder it started from
+    longer = _cfg(steps=3, optim=OptimConfig(lr=3e-3, warmup_steps=1, total_steps=3, extended_from=(2,)))
+    resumed = train_lm(longer, shards["train"], tmp_path / "ft", resume=tmp_path / "ft", env=env)
+    assert json.loads((resumed / "train_summary.json").read_text())["init"] == str(base)
+    assert json.loads((tmp_path / "ft" / "checkpoint-000003" / "trainer_state.json").read_text())["init"] == str(base)
 
     with pytest.raises(UserError, match=r"init: .* is not a saved model folder"):
         Trainer(_cfg(), shards["train"], tmp_path / "x", init=tmp_path / "nothing", env=env)
