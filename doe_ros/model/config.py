@@ -76,6 +76,9 @@ class SamplingConfig:
     # imagination sees only the newest `imagine_frames` frames, encoded afresh from BOS as the imagine task's
     # training examples hold them (0: the whole live context of history_frames)
     imagine_frames: int = 0
+    # ... and so does every later imagined frame: the newest `imagine_frames` frames, real or imagined, afresh
+    # (off: the later frames follow the first in its context, which grows by one frame a step)
+    imagine_sliding: bool = False
     # answers see only the newest `answer_frames` frames (then the frame's description and the question),
     # encoded afresh from BOS as the QA tasks' training examples hold them (0: the whole live context)
     answer_frames: int = 0
@@ -203,9 +206,11 @@ class DoeConfig:
             # answers on the newest frame, as the QA tasks train (TaskFrames.qa / counterfactual 1); chosen on
             # val-v1: counterfactual keyword AP / AR 0.74 / 0.43 vs 0.35 / 0.30 on the 5 history frames, 336 vs 291
             # of 338 answers one of the narrator's sentences (2 frames: 0.34 / 0.34)
+            # every later imagined frame after the newest 2 frames too (imagine_sliding); chosen on val-v1: +1.5 s
+            # PSNR 21.44 vs 21.02 dB (copy-last 21.62), SSIM 0.790 vs 0.770; +0.5 s the same frames
             sampling=SamplingConfig(image_top_k=64, cfg_scale=2.0, plan_value_mean=True, plan_top_p=0.3,
                                     answer_temperature=0.0, action_temperature=0.0, imagine_frames=2,
-                                    answer_frames=1),
+                                    imagine_sliding=True, answer_frames=1),
         )
 
     @classmethod

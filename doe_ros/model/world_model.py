@@ -387,20 +387,32 @@ class DoeWorldModel:
             entry = self._sync(frames, stats)
             cache, fresh = self._imagine_context()
             config, gen = self.config, self._generator(entry, "imagine")
+            s = config.sampling
+            n = s.imagine_frames
+            # with imagine_sliding: the newest frames' (image ids, plan turn after it), real then imagined
+            spans = [(f.image_ids, f.plan_ids) for f in self.stream.frames[-n:]] if s.imagine_sliding and n else None
         t0 = time.perf_counter()
         if fresh:
             feed(self.transformer, cache, fresh)
             stats.tokens_prompt += len(fresh)
-        s, h_w = config.sampling, config.grid
+        h_w = config.grid
         b = self.builder
         images = []
-        for motion in poses_to_steps(actions):
-            ids = b.plan_turn_ids(motion) + b.prompt_ids(b.draw_prompt(False))
+        for k, motion in enumerate(poses_to_steps(actions)):
+            turn = b.plan_turn_ids(motion)
+            ids = turn + b.prompt_ids(b.draw_prompt(False))
+            if spans is not None:
+                spans[-1] = (spans[-1][0], turn)
+                if k > 0:  # the frame after an imagined one: the newest n frames afresh, as the task trains
+                    cache = self.transformer.new_cache(dtype=cache.dtype)
+                    ids = self._window_ids(spans[-n:]) + b.prompt_ids(b.draw_prompt(False))
             stats.tokens_prompt += len(ids)
             block, _ = generate_image(self.transformer, cache, None, self.masks, h_w[0], h_w[1],
                                       config.size_token_unit,
                                       SampleSpec(s.image_temperature, s.image_top_k), s.cfg_scale, gen,
                                       prefix=ids)
+            if spans is not None:
+                spans.append((block, None))
             stats.tokens_generated += len(block)
             codes = image_block_codes(block, self.layout, config.size_token_unit)
             images.append(self._decode_image(codes))
@@ -468,12 +480,17 @@ class DoeWorldModel:
         st = self.stream
         if n <= 0 or n >= len(st.frames):
             return None
+        return self.transformer.new_cache(dtype=st.cache.dtype), self._window_ids(
+            [(f.image_ids, f.plan_ids) for f in st.frames[-n:-1]] + [(st.frames[-1].image_ids, None)])
+
+    def _window_ids(self, spans: Sequence[tuple[list[int], list[int] | None]]) -> list[int]:
+        """BOS, then per frame (image ids, the plan turn after it or None) the draw prompt (the first-image one
+        first), the image and the plan turn: frames encoded from BOS as a training example holds them."""
         b = self.builder
         ids = [self.layout.bos]
-        kept = st.frames[-n:]
-        for i, f in enumerate(kept):
-            ids += b.prompt_ids(b.draw_prompt(first=i == 0)) + f.image_ids + (f.plan_ids if i < n - 1 else [])
-        return self.transformer.new_cache(dtype=st.cache.dtype), ids
+        for i, (image_ids, plan_ids) in enumerate(spans):
+            ids += b.prompt_ids(b.draw_prompt(first=i == 0)) + image_ids + (plan_ids or [])
+        return ids
 
     def numerics(self) -> dict[str, str]:
         """The weight forms in use as the values of the parameters that select them (what "auto" chose on this

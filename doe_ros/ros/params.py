@@ -120,6 +120,8 @@ SAMPLING_FIELDS: dict[str, list[tuple[str, str, tuple[float, float] | None, str]
         ("cfg_scale", "cfg_scale", (1.0, 20.0), "classifier-free guidance inside images (1 = off)"),
         ("frames", "imagine_frames", (0, 16), "newest frames imagination sees, encoded afresh from BOS as the imagine "
          "task trains (0 = every history frame)"),
+        ("sliding", "imagine_sliding", None, "every later imagined frame also sees only the newest image.frames frames, "
+         "real or imagined, encoded afresh (off: it follows the first in its growing context)"),
     ],
     "plan": [
         ("top_p", "plan_top_p", (0.0, 1.0), "probability mass of the bins whose mean decodes each plan value, where "

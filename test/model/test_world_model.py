@@ -17,6 +17,8 @@ from doe_ros.model.sequence import SeqFrame
 from doe_ros.model.text import write_chameleon_standin
 from doe_ros.model.transformer import DoeTransformer, TransformerConfig
 from doe_ros.model.vq import VQConfig, VQGAN
+from doe_ros.model.decode import SampleSpec, generate_image, image_block_codes
+from doe_ros.model.pose import poses_to_steps
 from doe_ros.model.world_model import builtin_corpus
 
 TINY = DoeConfig.tiny()
@@ -540,6 +542,31 @@ def test_imagine_frames_encodes_the_newest_frames_afresh():
     with pytest.raises(ValueError, match="imagine_frames"):
         replace(short.config.sampling, imagine_frames=-1)
 
+
+def test_imagine_sliding_draws_every_frame_after_the_newest_frames_afresh():
+    """sampling.imagine_sliding with imagine_frames 2: the first imagined frame is the one imagine_frames alone
+    draws; the third is drawn after exactly the first two imagined frames (each with the plan turn that led on
+    from it), encoded from BOS as the imagine task's examples hold them (greedy, no guidance: comparable)."""
+    frames = make_frames(3, seed=10)
+    greedy = replace(TINY.sampling, image_temperature=0.0, cfg_scale=1.0, imagine_frames=2)
+    sliding = DoeWorldModel.random_init(TINY, seed=6)
+    sliding.config = sliding.config.with_changes(sampling=replace(greedy, imagine_sliding=True))
+    plain = DoeWorldModel.random_init(TINY, seed=6)
+    plain.config = plain.config.with_changes(sampling=greedy)
+    actions = np.cumsum(np.array([MOTION, MOTION, MOTION]), axis=0)
+    mine: list[torch.Tensor] = []
+    ref: list[torch.Tensor] = []
+    sliding.imagine(frames, actions, codes_out=mine)
+    plain.imagine(frames, actions, codes_out=ref)
+    assert torch.equal(mine[0], ref[0])
+    b, sep = sliding.builder, sliding.layout.sep
+    turns = [b.plan_turn_ids(step) for step in poses_to_steps(actions)]
+    spans = [(b.image_block_ids(mine[i]) + [sep], turns[i + 1]) for i in (0, 1)]
+    ids = sliding._window_ids(spans) + b.prompt_ids(b.draw_prompt(False))
+    block, _ = generate_image(sliding.transformer, sliding.transformer.new_cache(), None, sliding.masks, *TINY.grid,
+                              TINY.size_token_unit, SampleSpec(0.0, 0), 1.0, None, prefix=ids)
+    assert torch.equal(image_block_codes(block, sliding.layout, TINY.size_token_unit), mine[2])
+    assert sliding.stream.stamps == [f.stamp_ns for f in frames]  # the live context as it was
 
 def test_answer_frames_answers_on_the_newest_frames_afresh():
     """sampling.answer_frames 1 on a 4-frame context answers as a model given only the newest frame and the

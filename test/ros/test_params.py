@@ -101,6 +101,8 @@ def test_predictor_ranges_and_valid_changes(ros, model_dir, loaded):
     assert loaded.model.config.sampling.image_top_k == 7  # reached the shared model
     assert not _set(node, "image.frames", 17).successful
     assert _set(node, "image.frames", 2).successful and loaded.model.config.sampling.imagine_frames == 2
+    assert not _set(node, "image.sliding", 1).successful  # a switch takes a bool
+    assert _set(node, "image.sliding", False).successful and not loaded.model.config.sampling.imagine_sliding
     assert _set(node, "diagnostic_updater.period", 2.0).successful
     assert node.diagnostics._timer.timer_period_ns == 2_000_000_000
 
