@@ -9,9 +9,10 @@ the end. Before the camera starts, the first node's model task is timed alone on
 (`model_alone`: no camera, executor or DDS), so a run's latencies can be set beside what the model costs
 on the CPU that day; `model_calls` has the means of the calls in the nodes, with `caller_waiting_pct`, the
 share of their time the model thread was off the CPU (with one model thread: waiting for the GIL or a
-core). The camera repeats the frames of a bundled bag (`--bag`; random pixels with `--bag ''`).
-`--model ''` (default) is the shipped built-in model; `--config tiny|builtin` uses a random-init model of
-that preset instead.
+core), and `host_steal_pct`, the share of the host's CPU time over the measured window that the hypervisor
+gave to other guests (/proc/stat): a shared VM's slow phases, apart from the code. The camera repeats the
+frames of a bundled bag (`--bag`; random pixels with `--bag ''`). `--model ''` (default) is the shipped built-in
+model; `--config tiny|builtin` uses a random-init model of that preset instead.
 """
 
 from __future__ import annotations
@@ -192,7 +193,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
     from rclpy.executors import ExternalShutdownException
     from rclpy.parameter import Parameter
 
-    from doe_ros.model.bench import host_info
+    from doe_ros.model.bench import cpu_times, host_info, steal_pct
     from doe_ros.ros.bringup import NODE_CLASSES, create_nodes, make_executor
 
     context = Context()
@@ -242,6 +243,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         model = nodes[0].session.model
         totals0 = dict(model.totals)
         rss0 = rss_bytes()
+        cpu0 = cpu_times()
         t0 = time.monotonic()
         published0 = camera.published
         rss_trace = []  # (s, MiB) every RSS_EVERY_S: a leak grows steadily, warm-up growth levels off
@@ -249,6 +251,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             rss_trace.append([round(now, 1), round(rss_bytes() / 2**20, 1)])
             wait.wait(min(RSS_EVERY_S, duration - now))
         rss1 = rss_bytes()
+        steal = steal_pct(cpu0, cpu_times())
         elapsed = time.monotonic() - t0
         published = camera.published - published0
         camera.close()
@@ -261,7 +264,8 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             "predictor_horizon": horizon, "published_frames": published,
             "rss_mib_after_warmup": round(rss0 / 2**20, 1), "rss_mib_end": round(rss1 / 2**20, 1),
             "rss_growth_pct": round(100.0 * (rss1 - rss0) / rss0, 2), "rss_mib_trace": rss_trace,
-            "host": host_info(), "num_threads": int(threads), "model_threads": nodes[0].session.threads,
+            "host": host_info(), "host_steal_pct": steal,
+            "num_threads": int(threads), "model_threads": nodes[0].session.threads,
             "prefill_dtype": prefill_dtype, "decode_weights": decode_weights,
             # what `auto` chose on this CPU, in the parameters' names ('weights': the weights as loaded)
             "prefill_form": forms["prefill_dtype"], "decode_form": forms["decode_weights"],

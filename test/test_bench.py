@@ -69,6 +69,20 @@ def test_host_info_names_the_cpu_and_the_flags_that_pick_kernels(monkeypatch):
     assert transformer.auto_prefill_dtype("cpu", torch.bfloat16) is None  # low-precision weights: as stored
 
 
+def test_steal_is_the_share_of_cpu_time_between_two_readings(tmp_path, monkeypatch):
+    from doe_ros.model import bench
+
+    # user nice system idle iowait irq softirq steal: 300 jiffies pass, 30 of them stolen
+    assert bench.steal_pct([100, 0, 10, 500, 0, 0, 0, 5], [300, 0, 20, 560, 0, 0, 0, 35]) == 10.0
+    assert bench.steal_pct(None, [1] * 8) is None and bench.steal_pct([1] * 8, [1] * 8) is None
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  2238223 0 183011 768707 4806 0 2595 109925 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\n")
+    monkeypatch.setattr(bench, "PROC_STAT", str(stat))
+    assert bench.cpu_times() == [2238223, 0, 183011, 768707, 4806, 0, 2595, 109925, 0, 0]
+    monkeypatch.setattr(bench, "PROC_STAT", str(tmp_path / "none"))
+    assert bench.cpu_times() is None
+
+
 def test_form_names_are_the_parameter_values():
     from doe_ros.model.transformer import QINT8, decode_weights_from_name, form_name, prefill_dtype_from_name
 

@@ -36,6 +36,30 @@ def host_info() -> dict:
             "torch": torch.__version__}
 
 
+PROC_STAT = "/proc/stat"
+STEAL_FIELD = 7  # of the aggregate "cpu" line: user nice system idle iowait irq softirq steal ...
+
+
+def cpu_times() -> list[int] | None:
+    """The host's aggregate CPU times (jiffies) from /proc/stat, or None where there is none (not Linux)."""
+    try:
+        with open(PROC_STAT, encoding="ascii") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    return [int(v) for v in fields[1:]] if fields and fields[0] == "cpu" else None
+
+
+def steal_pct(before: list[int] | None, after: list[int] | None) -> float | None:
+    """The share (%) of all CPU time between two `cpu_times()` that the hypervisor gave to other guests: on a
+    shared VM, the reason a run is slower with the same code."""
+    if before is None or after is None or len(before) <= STEAL_FIELD:
+        return None
+    delta = [b - a for a, b in zip(before, after)]
+    total = sum(delta)
+    return round(100.0 * delta[STEAL_FIELD] / total, 1) if total > 0 else None
+
+
 @dataclass(frozen=True)
 class BenchConfig:
     """What to measure; defaults fit the built-in model on a shared CPU in about a minute."""
