@@ -192,6 +192,7 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
     ids = torch.randint(3, config.vocab_size, (1, longest), generator=gen).to(device)
     prompt, n = ids[:, : bench.prompt_tokens], bench.new_tokens
     weight_bytes = sum(p.numel() * p.element_size() for p in ours.parameters())
+    cpu0 = cpu_times()
     report: dict = {
         "bench": bench.to_dict(),
         "params": ours.num_parameters(),
@@ -259,6 +260,7 @@ def run(bench: BenchConfig, log: Callable[[str], None] = print) -> dict:
             f"= {bench.prefill_tokens / seconds:.0f} tokens/s")
 
     report["decode_vs_context"] = [_decode_at(ours, hf, ids, c, bench, device, log) for c in bench.contexts]
+    report["host_steal_pct"] = steal_pct(cpu0, cpu_times())  # over the whole measurement
     if bench.compile:
         report.update(_compiled(ours, prompt, n, bench, log))
     return report
