@@ -190,11 +190,11 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
     """The benchmark itself; returns the JSON report."""
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import ExternalShutdownException
     from rclpy.parameter import Parameter
 
     from doe_ros.model.bench import cpu_times, host_info, steal_pct
     from doe_ros.ros.bringup import NODE_CLASSES, create_nodes, make_executor
+    from doe_ros.ros.env import SpinThread
 
     context = Context()
     rclpy.init(context=context)
@@ -203,13 +203,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
     nodes = []
     camera = None
 
-    def spin() -> None:
-        try:
-            executor.spin()
-        except ExternalShutdownException:
-            pass
-
-    spin_thread = threading.Thread(target=spin, daemon=True)
+    spinner = SpinThread(executor, "bench-spin")  # stops spinning before the executor shuts down (rclpy#968)
     wait = threading.Event()
     try:
         t_load = time.monotonic()
@@ -228,7 +222,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
                             task, plan_reasoning, session.history_frames, horizon)
         for node in nodes:
             executor.add_node(node)
-        spin_thread.start()
+        spinner.start()
         camera = SyntheticCamera(rate, hw, frames, len(nodes))
         camera.process.start()
         if not camera.ready.wait(60):
@@ -287,9 +281,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             }
         return report
     finally:
-        executor.shutdown()
-        if spin_thread.is_alive():
-            spin_thread.join(5)
+        spinner.stop()
         for node in nodes:
             node.destroy_node()
         if camera is not None:

@@ -390,7 +390,7 @@ class DoeWorldModel:
             s = config.sampling
             n = s.imagine_frames
             # with imagine_sliding: the newest frames' (image ids, plan turn after it), real then imagined
-            spans = [(f.image_ids, f.plan_ids) for f in self.stream.frames[-n:]] if s.imagine_sliding and n else None
+            spans = self._frame_spans(n) if s.imagine_sliding and n else None
         t0 = time.perf_counter()
         if fresh:
             feed(self.transformer, cache, fresh)
@@ -480,8 +480,12 @@ class DoeWorldModel:
         st = self.stream
         if n <= 0 or n >= len(st.frames):
             return None
-        return self.transformer.new_cache(dtype=st.cache.dtype), self._window_ids(
-            [(f.image_ids, f.plan_ids) for f in st.frames[-n:-1]] + [(st.frames[-1].image_ids, None)])
+        return self.transformer.new_cache(dtype=st.cache.dtype), self._window_ids(self._frame_spans(n))
+
+    def _frame_spans(self, n: int) -> list[tuple[list[int], list[int] | None]]:
+        """(image ids, plan turn after it) of the live context's newest `n` frames; the tip frame's plan turn is
+        None (it is written when the next frame brings its ego motion)."""
+        return [(f.image_ids, f.plan_ids) for f in self.stream.frames[-n:]]
 
     def _window_ids(self, spans: Sequence[tuple[list[int], list[int] | None]]) -> list[int]:
         """BOS, then per frame (image ids, the plan turn after it or None) the draw prompt (the first-image one

@@ -5,8 +5,9 @@ runs its share with gradient accumulation (DDP syncs on the last one only), the 
 module's `doe_loss` (weighted CE with actions x5, plus z-loss 1e-5), then grad clipping and AdamW with a
 cosine schedule. bf16 autocast on CUDA, fp32 on CPU (bf16 autocast there too with dtype bfloat16).
 Checkpoints are folders: the DoeWorldModel files (`save_pretrained`), `trainer_state.json` (step + the train
-config), `optimizer.pt` (tensors only, loaded with weights_only=True) and one `rng-rank{r}.pt` per rank. Resuming refuses a checkpoint whose
-architecture differs from the run's config and names the first differing field.
+config), `optimizer.pt` (tensors only, loaded with weights_only=True) and one `rng-rank{r}.pt` per rank.
+Resuming refuses a checkpoint whose architecture differs from the run's config and names the first
+differing field.
 
 Fine-tuning (`init`): a run may start from the weights of a saved model folder (`save_pretrained`, e.g. the
 shipped `models/doe_builtin` or a converted checkpoint) instead of fresh ones: its VQ and BPE are kept, the
