@@ -484,8 +484,9 @@ class Attention(nn.Module):
         self.fused: Fused | None = None
         self.fused_norm: Fused | None = None
 
-    def forward(self, x: torch.Tensor, ctx: ForwardContext, layer: int) -> torch.Tensor:
-        """x: (B, T, hidden); returns (B, T, hidden)."""
+    def forward(self, x: torch.Tensor, ctx: ForwardContext, layer: int, last_only: bool = False) -> torch.Tensor:
+        """x: (B, T, hidden); returns (B, T, hidden), or (B, 1, hidden) for the last position alone with
+        `last_only` (the keys and values of every position still go into the cache)."""
         B, T, _ = x.shape
         H, KV, D = self.heads, self.kv_heads, self.head_dim
         fused, norm = self.fused, self.fused_norm
@@ -507,17 +508,26 @@ class Attention(nn.Module):
             q = rope_signed(self.q_norm(q.view(B, T, H, D)), ctx.cos, ctx.sin_signed)
             k = rope_signed(self.k_norm(k.view(B, T, KV, D)), ctx.cos, ctx.sin_signed)
         k, v = k.transpose(1, 2), v.view(B, T, KV, D).transpose(1, 2)
+        if last_only and T > 1 and ctx.rows is None:
+            # the last query sees every key: no mask
+            y = _cached_attention(q[:, -1:], k, v, ctx.cache, layer, ctx.start, None, False)
+            y = y.transpose(1, 2).reshape(B, 1, H * D)
+            return self.o_proj(y) if fused is None else linear(y, out_weight, out_bias)
+        # a bf16 pass (prefill_dtype) multiplies in bf16 in the attention too
+        lowp = torch.bfloat16 if ctx.lowp == torch.bfloat16 else None
         if ctx.rows is not None:  # one cache per batch row: the linears ran on all rows at once
-            y = torch.cat([_cached_attention(q[b:b + 1], k[b:b + 1], v[b:b + 1], cache, layer, start, mask, False)
+            y = torch.cat([_cached_attention(q[b:b + 1], k[b:b + 1], v[b:b + 1], cache, layer, start, mask, False,
+                                             lowp)
                            for b, (cache, start, mask) in enumerate(ctx.rows)])
         else:
-            y = _cached_attention(q, k, v, ctx.cache, layer, ctx.start, ctx.mask, ctx.causal)
+            y = _cached_attention(q, k, v, ctx.cache, layer, ctx.start, ctx.mask, ctx.causal, lowp)
         y = y.transpose(1, 2).reshape(B, T, H * D)
         return self.o_proj(y) if fused is None else linear(y, out_weight, out_bias)
 
 
 def _cached_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, cache: KVCache | None, layer: int,
-                      start: int, mask: torch.Tensor | None, causal: bool) -> torch.Tensor:
+                      start: int, mask: torch.Tensor | None, causal: bool,
+                      lowp: torch.dtype | None = None) -> torch.Tensor:
     """q (B, T, heads, D), new k/v (B, kv_heads, T, D): written into `cache` at `start` (when given), then
     attention over everything it holds; returns (B, heads, T, D)."""
     if cache is not None:
@@ -526,8 +536,32 @@ def _cached_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, cache: 
         k, v = cache.write(layer, start, k, v)
         if k.dtype != q.dtype:
             k, v = k.to(q.dtype), v.to(q.dtype)
+    if lowp is not None and q.shape[1] > 1:
+        return _lowp_attention(q, k, v, mask, causal, lowp)
     return F.scaled_dot_product_attention(q.transpose(1, 2), k, v, attn_mask=mask, is_causal=causal,
                                           enable_gqa=k.shape[1] != q.shape[2])
+
+
+def _lowp_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None, causal: bool,
+                    lowp: torch.dtype) -> torch.Tensor:
+    """Attention whose two products run in `lowp` (bf16), for (B, T, heads, D) queries and (B, kv_heads, S, D)
+    keys/values; returns (B, heads, T, D) in q's dtype.
+
+    On a CPU with native bf16 products both matrix products take half the time of fp32 ones, and of SDPA's
+    fp32 kernel (206 queries x 1001 keys, 4 heads: 3.3 -> 1.6 ms on the dev box), whose bf16 inputs it does
+    not speed up. The scores stay bf16 (the mask's 0 / -inf add exactly there); softmax accumulates in fp32.
+    The query groups of a kv head (GQA) share one product."""
+    B, T, H, D = q.shape
+    KV, S = k.shape[1], k.shape[2]
+    G = H // KV
+    qg = (q * D ** -0.5).to(lowp).transpose(1, 2).reshape(B, KV, G * T, D)
+    scores = torch.matmul(qg, k.to(lowp).transpose(-1, -2)).view(B, KV, G, T, S)
+    if causal and mask is None:
+        mask = torch.full((T, S), float("-inf"), device=q.device).triu_(S - T + 1)
+    if mask is not None:
+        scores.add_(mask)
+    probs = torch.softmax(scores, -1).view(B, KV, G * T, S)  # accumulated in fp32, stored in lowp
+    return torch.matmul(probs, v.to(lowp)).view(B, H, T, D).to(q.dtype)
 
 
 class MLP(nn.Module):
@@ -564,13 +598,16 @@ class Block(nn.Module):
         self.swin_norm = config.swin_norm
         self.dropout = nn.Dropout(config.dropout)
 
-    def forward(self, x: torch.Tensor, ctx: ForwardContext, layer: int) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, ctx: ForwardContext, layer: int, last_only: bool = False) -> torch.Tensor:
+        """x: (B, T, hidden) -> (B, T, hidden); with `last_only` (B, 1, hidden), the last position's alone
+        (every position's keys and values still go into the cache)."""
         # dropout only while training with p > 0: a no-op module call per branch is measurable per token
         drop = self.dropout if self.training and self.dropout.p > 0 else _identity
+        last = (lambda t: t[:, -1:]) if last_only else _identity
         if self.swin_norm:
-            x = x + drop(self.input_layernorm(self.self_attn(x, ctx, layer)))
+            x = last(x) + drop(self.input_layernorm(self.self_attn(x, ctx, layer, last_only)))
             return x + drop(self.post_attention_layernorm(self.mlp(x, ctx.lowp)))
-        x = x + drop(self.self_attn(self.input_layernorm(x), ctx, layer))
+        x = last(x) + drop(self.self_attn(self.input_layernorm(x), ctx, layer, last_only))
         return x + drop(self.mlp(self.post_attention_layernorm(x), ctx.lowp))
 
 
@@ -645,8 +682,10 @@ class DoeTransformer(nn.Module):
         # every key, and with no earlier tokens a chunk is plain causal
         cos, sin_signed = cos.to(x.dtype).unsqueeze(-2), sin_signed.to(x.dtype).unsqueeze(-2)
         ctx = ForwardContext(cos, sin_signed, cache, start, mask, start == 0 and T > 1, self._weight_form(T))
+        final = len(self.model.layers) - 1
+        # the last layer computes the output of the last position alone (its keys and values of all)
         for i, layer in enumerate(self.model.layers):
-            x = layer(x, ctx, i)
+            x = layer(x, ctx, i, last_only and i == final)
         if cache is not None:
             cache.advance(T, None if positions is None else int(positions.max()) + 1)
         return self._logits(x, ctx.lowp, last_only, vocab)
@@ -749,8 +788,9 @@ class DoeTransformer(nn.Module):
         """Run the decoder's linear layers of multi-token passes (prefill, plan mask pass) in `dtype`
         (bfloat16), with fp32 accumulation in the kernel, or as QINT8 (CPU only: int8 weights, one scale per
         output row, times the pass's activations quantized to int8, int32 accumulation; the MLP's down_proj stays
-        in the model's dtype); norms, attention, the residual stream, the KV cache and the logits keep the
-        model's dtype. None = off. Needs the decode layout (set_decode_layout)."""
+        in the model's dtype). With bfloat16 the attention's two products in those passes run in bf16 too
+        (`_lowp_attention`). Norms, the softmax's sums, the residual stream, the KV cache and the logits keep
+        the model's dtype. None = off. Needs the decode layout (set_decode_layout)."""
         if dtype == QINT8:
             if not qint8_available():
                 raise ValueError("prefill dtype int8 needs a CPU quantized engine (torch.backends.quantized)")

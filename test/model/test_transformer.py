@@ -337,6 +337,48 @@ def test_prefill_dtype_runs_multi_token_passes_in_bf16_and_follows_updates():
         model.set_prefill_dtype(torch.int8)
 
 
+@pytest.mark.parametrize("kv_heads, cached", [(4, 0), (4, 9), (2, 9)])
+def test_bf16_attention_is_sdpa_with_bf16_products(kv_heads, cached):
+    """The attention of bf16 passes: SDPA's result within bf16 rounding, after a cache (the chunk mask) or
+    without one (causal), with grouped kv heads too."""
+    import torch.nn.functional as F
+
+    from doe_ros.model.transformer import _chunk_mask, _lowp_attention
+
+    g = torch.Generator().manual_seed(0)
+    T, H, D = 12, 4, 16
+    q = torch.randn(1, T, H, D, generator=g)
+    k, v = torch.randn(1, kv_heads, cached + T, D, generator=g), torch.randn(1, kv_heads, cached + T, D, generator=g)
+    mask = _chunk_mask(cached, T, torch.float32, q.device) if cached else None
+    want = F.scaled_dot_product_attention(q.transpose(1, 2), k, v, attn_mask=mask, is_causal=not cached,
+                                          enable_gqa=kv_heads != H)
+    got = _lowp_attention(q, k, v, mask, not cached, torch.bfloat16)
+    assert got.dtype == torch.float32 and got.shape == want.shape
+    torch.testing.assert_close(got, want, atol=0.03, rtol=0.03)
+    assert (got - want).abs().max() > 0  # bf16 products: close, not equal
+
+
+def test_bf16_passes_take_the_bf16_attention(monkeypatch):
+    from doe_ros.model import transformer
+    from doe_ros.model.transformer import PREFILL_MIN_TOKENS
+
+    calls = []
+    real = transformer._lowp_attention
+    monkeypatch.setattr(transformer, "_lowp_attention", lambda *a: calls.append(a[0].shape[1]) or real(*a))
+    model = make_model().set_decode_layout()
+    x = ids(1, 2 * PREFILL_MIN_TOKENS)
+    with torch.no_grad():
+        model(x)
+        assert calls == []  # no prefill dtype: SDPA
+        model.set_prefill_dtype(torch.bfloat16)
+        cache = model.new_cache()
+        model(x, cache)
+        assert calls == [len(x[0])] * TINY.num_hidden_layers
+        model(x[:, :1], cache)  # a decoding step is not a bf16 pass
+        model(x, cache, last_only=True)  # the last layer's one query: SDPA
+        assert len(calls) == 2 * TINY.num_hidden_layers - 1
+
+
 def test_int8_prefill_runs_multi_token_passes_close_to_fp32_and_follows_updates():
     from doe_ros.model.transformer import PREFILL_MIN_TOKENS, QINT8, PackedInt8, qint8_available
 
