@@ -542,26 +542,37 @@ def _cached_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, cache: 
                                           enable_gqa=k.shape[1] != q.shape[2])
 
 
+LOWP_SCORES = 1 << 24  # _lowp_attention's largest score block (elements): queries go in chunks beyond it
+
+
 def _lowp_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None, causal: bool,
                     lowp: torch.dtype) -> torch.Tensor:
     """Attention whose two products run in `lowp` (bf16), for (B, T, heads, D) queries and (B, kv_heads, S, D)
     keys/values; returns (B, heads, T, D) in q's dtype.
 
-    On a CPU with native bf16 products both matrix products take half the time of fp32 ones, and of SDPA's
-    fp32 kernel (206 queries x 1001 keys, 4 heads: 3.3 -> 1.6 ms on the dev box), whose bf16 inputs it does
-    not speed up. The scores stay bf16 (the mask's 0 / -inf add exactly there); softmax accumulates in fp32.
-    The query groups of a kv head (GQA) share one product."""
+    On a CPU with native bf16 products both matrix products take about half the time of fp32 ones, while
+    SDPA's CPU kernel is no faster for bf16 inputs than for fp32 ones. The scores stay bf16 (the mask's
+    0 / -inf add exactly there); the softmax sums in fp32. The query groups of a kv head (GQA) share one
+    product. Queries go in chunks whose scores hold at most LOWP_SCORES elements (32 MiB in bf16): a long
+    prompt of a large model never holds all of its (heads, T, S) scores at once, as SDPA's kernel does not."""
     B, T, H, D = q.shape
     KV, S = k.shape[1], k.shape[2]
     G = H // KV
-    qg = (q * D ** -0.5).to(lowp).transpose(1, 2).reshape(B, KV, G * T, D)
-    scores = torch.matmul(qg, k.to(lowp).transpose(-1, -2)).view(B, KV, G, T, S)
     if causal and mask is None:
-        mask = torch.full((T, S), float("-inf"), device=q.device).triu_(S - T + 1)
-    if mask is not None:
-        scores.add_(mask)
-    probs = torch.softmax(scores, -1).view(B, KV, G * T, S)  # accumulated in fp32, stored in lowp
-    return torch.matmul(probs, v.to(lowp)).view(B, H, T, D).to(q.dtype)
+        mask = _chunk_mask(S - T, T, torch.float32, q.device)
+    keys, values = k.to(lowp).transpose(-1, -2), v.to(lowp)
+    step = max(1, LOWP_SCORES // (B * H * S))
+    out = []
+    for a in range(0, T, step):
+        part = q[:, a:a + step]
+        t = part.shape[1]
+        qg = (part * D ** -0.5).to(lowp).transpose(1, 2).reshape(B, KV, G * t, D)
+        scores = torch.matmul(qg, keys).view(B, KV, G, t, S)
+        if mask is not None:
+            scores.add_(mask[a:a + t])
+        probs = torch.softmax(scores, -1).view(B, KV, G * t, S)  # accumulated in fp32, stored in lowp
+        out.append(torch.matmul(probs, values).view(B, H, t, D))
+    return (out[0] if len(out) == 1 else torch.cat(out, 2)).to(q.dtype)
 
 
 class MLP(nn.Module):

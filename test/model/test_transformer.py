@@ -337,13 +337,18 @@ def test_prefill_dtype_runs_multi_token_passes_in_bf16_and_follows_updates():
         model.set_prefill_dtype(torch.int8)
 
 
-@pytest.mark.parametrize("kv_heads, cached", [(4, 0), (4, 9), (2, 9)])
-def test_bf16_attention_is_sdpa_with_bf16_products(kv_heads, cached):
+@pytest.mark.parametrize("kv_heads, cached, chunked", [(4, 0, False), (4, 9, False), (2, 9, False), (2, 9, True),
+                                                      (4, 0, True)])
+def test_bf16_attention_is_sdpa_with_bf16_products(kv_heads, cached, chunked, monkeypatch):
     """The attention of bf16 passes: SDPA's result within bf16 rounding, after a cache (the chunk mask) or
-    without one (causal), with grouped kv heads too."""
+    without one (causal), with grouped kv heads too, and in query chunks (a score block of 5 queries)."""
     import torch.nn.functional as F
 
+    from doe_ros.model import transformer
     from doe_ros.model.transformer import _chunk_mask, _lowp_attention
+
+    if chunked:
+        monkeypatch.setattr(transformer, "LOWP_SCORES", 5 * 4 * (cached + 12))
 
     g = torch.Generator().manual_seed(0)
     T, H, D = 12, 4, 16
