@@ -508,19 +508,17 @@ class Attention(nn.Module):
             q = rope_signed(self.q_norm(q.view(B, T, H, D)), ctx.cos, ctx.sin_signed)
             k = rope_signed(self.k_norm(k.view(B, T, KV, D)), ctx.cos, ctx.sin_signed)
         k, v = k.transpose(1, 2), v.view(B, T, KV, D).transpose(1, 2)
-        if last_only and T > 1 and ctx.rows is None:
-            # the last query sees every key: no mask
-            y = _cached_attention(q[:, -1:], k, v, ctx.cache, layer, ctx.start, None, False)
-            y = y.transpose(1, 2).reshape(B, 1, H * D)
-            return self.o_proj(y) if fused is None else linear(y, out_weight, out_bias)
+        mask, causal = ctx.mask, ctx.causal
+        if last_only and T > 1 and ctx.rows is None:  # every key goes into the cache, one query attends
+            q, T, mask, causal = q[:, -1:], 1, None, False  # the last query sees every key: no mask
         # a bf16 pass (prefill_dtype) multiplies in bf16 in the attention too
         lowp = torch.bfloat16 if ctx.lowp == torch.bfloat16 else None
         if ctx.rows is not None:  # one cache per batch row: the linears ran on all rows at once
-            y = torch.cat([_cached_attention(q[b:b + 1], k[b:b + 1], v[b:b + 1], cache, layer, start, mask, False,
-                                             lowp)
-                           for b, (cache, start, mask) in enumerate(ctx.rows)])
+            y = torch.cat([_cached_attention(q[b:b + 1], k[b:b + 1], v[b:b + 1], cache, layer, start, row_mask,
+                                             False, lowp)
+                           for b, (cache, start, row_mask) in enumerate(ctx.rows)])
         else:
-            y = _cached_attention(q, k, v, ctx.cache, layer, ctx.start, ctx.mask, ctx.causal, lowp)
+            y = _cached_attention(q, k, v, ctx.cache, layer, ctx.start, mask, causal, lowp)
         y = y.transpose(1, 2).reshape(B, T, H * D)
         return self.o_proj(y) if fused is None else linear(y, out_weight, out_bias)
 
