@@ -75,6 +75,8 @@ def test_steal_is_the_share_of_cpu_time_between_two_readings(tmp_path, monkeypat
     # user nice system idle iowait irq softirq steal: 300 jiffies pass, 30 of them stolen
     assert bench.steal_pct([100, 0, 10, 500, 0, 0, 0, 5], [300, 0, 20, 560, 0, 0, 0, 35]) == 10.0
     assert bench.steal_pct(None, [1] * 8) is None and bench.steal_pct([1] * 8, [1] * 8) is None
+    # guest time is part of user time already: counted once
+    assert bench.steal_pct([100, 0, 10, 500, 0, 0, 0, 5, 50, 0], [300, 0, 20, 560, 0, 0, 0, 35, 150, 0]) == 10.0
     stat = tmp_path / "stat"
     stat.write_text("cpu  2238223 0 183011 768707 4806 0 2595 109925 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\n")
     monkeypatch.setattr(bench, "PROC_STAT", str(stat))

@@ -55,7 +55,8 @@ def steal_pct(before: list[int] | None, after: list[int] | None) -> float | None
     shared VM, the reason a run is slower with the same code."""
     if before is None or after is None or len(before) <= STEAL_FIELD:
         return None
-    delta = [b - a for a, b in zip(before, after)]
+    # the fields after steal (guest, guest_nice) are already counted in user and nice (proc(5))
+    delta = [b - a for a, b in zip(before[:STEAL_FIELD + 1], after[:STEAL_FIELD + 1])]
     total = sum(delta)
     return round(100.0 * delta[STEAL_FIELD] / total, 1) if total > 0 else None
 
