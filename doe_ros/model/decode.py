@@ -262,19 +262,27 @@ def nucleus_mean_id(scores: torch.Tensor, top_p: float = VALUE_TOP_P) -> int:
     value: the L2-optimal point estimate of the value under the model, where the argmax of a broad
     distribution jumps between neighbouring modes. The mean is rounded to the nearest allowed id.
     """
+    return nucleus_mean_ids(scores[None], top_p)[0]
+
+
+def nucleus_mean_ids(scores: torch.Tensor, top_p: float = VALUE_TOP_P) -> list[int]:
+    """`nucleus_mean_id` of each row of masked (R, V) scores, in one pass of batched ops (a plan's 15 values
+    at once)."""
     probs = torch.softmax(scores.float(), dim=-1)
     # a trained model's nucleus is a few dozen bins: the top NUCLEUS_TOPK ids, sorted, unless they hold
-    # less than the nucleus mass (then every id, as before)
-    p, ids = torch.topk(probs, min(NUCLEUS_TOPK, probs.numel()))
-    if float(p.sum()) < top_p:
-        p, ids = torch.sort(probs, descending=True)
-    keep = int(torch.searchsorted(torch.cumsum(p, 0), torch.tensor(top_p)).clamp(max=len(p) - 1)) + 1
-    p, ids = p[:keep], ids[:keep]
-    mean = float((p * ids.to(p.dtype)).sum() / p.sum())
-    nearest = int(round(mean))
-    if torch.isfinite(scores[nearest]):  # inside the allowed range (bins are contiguous id ranges)
-        return nearest
-    return int(ids[torch.argmin((ids.to(p.dtype) - mean).abs())])
+    # less than the nucleus mass (then every id)
+    p, ids = torch.topk(probs, min(NUCLEUS_TOPK, probs.shape[-1]))
+    if bool((p.sum(-1) < top_p).any()):
+        p, ids = torch.sort(probs, dim=-1, descending=True)
+    cum = torch.cumsum(p, -1)
+    keep = torch.searchsorted(cum, torch.full((len(p), 1), top_p)).clamp(max=p.shape[-1] - 1) + 1
+    p = p * (torch.arange(p.shape[-1]) < keep)  # the nucleus of each row; the ids after it weigh 0
+    mean = (p * ids.to(p.dtype)).sum(-1) / p.sum(-1)
+    nearest = mean.round().long()
+    inside = torch.isfinite(scores.gather(-1, nearest[:, None]))[:, 0]  # bins are contiguous id ranges
+    # outside the allowed range: the nucleus id nearest the mean
+    off = torch.where(p > 0, (ids.to(p.dtype) - mean[:, None]).abs(), torch.inf).argmin(-1)
+    return torch.where(inside, nearest, ids.gather(-1, off[:, None])[:, 0]).tolist()
 
 
 def sample(scores: torch.Tensor, allowed: torch.Tensor, spec: SampleSpec,
@@ -563,38 +571,45 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
     def pick(scores: torch.Tensor, slot: int) -> int:
         return bins.start + sample(scores, slot_masks[slot], spec, None)
 
-    def rest_pass(head: list[int]) -> torch.Tensor:
-        """Feed `head + [EOA] + mask_ids + [SEP]`; the logits of every head token and, from EOA on, of the
-        masks (row j follows fed token j)."""
+    def pick_all(rows: torch.Tensor, slots: list[int]) -> list[int]:
+        """`pick` of each row in one batched call (sample() of one row per value would cost 15 calls)."""
+        allowed = torch.stack([slot_masks[slot] for slot in slots])
+        scores = rows.float().masked_fill(~allowed, float("-inf"))
+        picks = nucleus_mean_ids(scores, top_p) if value_mean else scores.argmax(-1).tolist()
+        return [bins.start + i for i in picks]
+
+    # the masks whose logits are read: the value slots (x, y, yaw); BOA/EOA slots are written as anchors
+    value_masks = [j for j in range(len(mask_ids)) if slot_masks[j % TOKENS_PER_WAYPOINT] is not None]
+
+    def rest_pass(head: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Feed `head + [EOA] + mask_ids + [SEP]`; the logits after each head token (row i follows head[i])
+        and those predicting the value slots of the masks (row i: `value_masks[i]`, which follows the fed
+        token just before that mask)."""
         x = torch.tensor([[*head, lay.eoa, *mask_ids, lay.sep]], dtype=torch.long, device=model.lm_head.weight.device)
-        return model(x, cache, vocab=bins)[0].float()
+        n = len(head)
+        out = model(x, cache, vocab=bins, read=[*range(n), *(n + j for j in value_masks)])[0].float()
+        return out[:n], out[n:]
 
     if draft:
         x_id, (y_draft, yaw_draft) = wp1[-1], draft
         start = cache.length
-        out = rest_pass([x_id, y_draft, yaw_draft])
-        y_id = pick(out[0], 2)
-        yaw_id = pick(out[1], 3) if y_id == y_draft else None
-        if yaw_id == yaw_draft:
-            out = out[3:]
-        elif yaw_id is not None:  # y right, yaw missed: keep x and y, feed the rest after the picked yaw
+        head, values = rest_pass([x_id, y_draft, yaw_draft])
+        y_id = pick(head[0], 2)
+        yaw_id = pick(head[1], 3) if y_id == y_draft else None
+        if yaw_id is not None and yaw_id != yaw_draft:  # y right, yaw missed: keep x and y, feed the rest
             cache.truncate(start + 2)
-            out = rest_pass([yaw_id])[1:]
-        else:  # y missed: keep x, feed the picked y, then the rest after the yaw it leads to
+            _, values = rest_pass([yaw_id])
+        elif yaw_id is None:  # y missed: keep x, feed the picked y, then the rest after the yaw it leads to
             cache.truncate(start + 1)
             yaw_id = pick(feed(model, cache, [y_id], bins).float(), 3)
-            out = rest_pass([yaw_id])[1:]
+            _, values = rest_pass([yaw_id])
         wp1 = [*wp1, y_id, yaw_id, lay.eoa]
     else:
         # yaw and EOA of waypoint 1 are not in the cache yet: they go in the same pass as the masks
-        out = rest_pass([wp1[-2]])[1:]  # from EOA on: out[j] follows mask j - 1 (out[0]: EOA)
+        _, values = rest_pass([wp1[-2]])
+    picked = dict(zip(value_masks, pick_all(values, [j % TOKENS_PER_WAYPOINT for j in value_masks])))
     ids = list(wp1)
     for j in range(len(mask_ids)):
         slot = j % TOKENS_PER_WAYPOINT
-        if slot == 0:
-            ids.append(lay.boa)
-        elif slot == TOKENS_PER_WAYPOINT - 1:
-            ids.append(lay.eoa)
-        else:
-            ids.append(pick(out[j], slot))
+        ids.append(lay.boa if slot == 0 else lay.eoa if slot == TOKENS_PER_WAYPOINT - 1 else picked[j])
     return ids

@@ -126,10 +126,8 @@ class KVCache:
         if n == 0:
             return
         keep = self.length - n
-        for buffers in (self.keys, self.values):
-            for buf in buffers:
-                # clone: source and destination overlap when keep > n
-                buf[:, :, :keep].copy_(buf[:, :, n : self.length].clone())
+        for buf in [*self.keys, *self.values]:
+            _shift_front(buf, n, keep)
         self.length = keep
 
     def truncate(self, length: int) -> None:
@@ -149,3 +147,18 @@ class KVCache:
             f"KVCache(layers={self.num_layers}, batch={self.batch}, length={self.length}, "
             f"position={self.position}, capacity={self.capacity}, dtype={self.dtype})"
         )
+
+
+SHIFT_BLOCKS = 8  # _shift_front moves a trim's kept slots in at most this many blocks
+
+
+def _shift_front(buf: torch.Tensor, n: int, keep: int) -> None:
+    """Move slots [n, n + keep) of a (B, heads, slots, D) buffer to [0, keep) in blocks of n slots: no
+    block's source overlaps its destination, and each is read before a later block overwrites it, so no
+    copy of the whole span is needed first. A short trim of a long cache copies the span instead."""
+    if n * SHIFT_BLOCKS < keep:
+        buf[:, :, :keep].copy_(buf[:, :, n : n + keep].clone())
+        return
+    for a in range(0, keep, n):
+        b = min(a + n, keep)
+        buf[:, :, a:b].copy_(buf[:, :, a + n : b + n])

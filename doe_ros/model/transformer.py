@@ -236,6 +236,12 @@ def _chunk_mask(start: int, length: int, dtype: torch.dtype, device: torch.devic
     return torch.full((length, start + length), float("-inf"), dtype=dtype, device=device).triu_(start + 1)
 
 
+def _mask_dtype(x: torch.Tensor, lowp: torch.dtype | str | None) -> torch.dtype:
+    """The chunk mask's dtype in a pass of hidden states `x` in weight form `lowp`: bf16 where the attention
+    multiplies in bf16 (its scores are bf16; 0 / -inf are exact there), else the hidden states' dtype."""
+    return torch.bfloat16 if lowp == torch.bfloat16 else x.dtype
+
+
 class ForwardContext(NamedTuple):
     """What every layer of one forward call shares: RoPE rows, the cache and the attention mask."""
 
@@ -557,7 +563,9 @@ def _lowp_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: tor
     KV, S = k.shape[1], k.shape[2]
     G = H // KV
     if causal and mask is None:
-        mask = _chunk_mask(S - T, T, torch.float32, q.device)
+        mask = _chunk_mask(S - T, T, lowp, q.device)
+    elif mask is not None and mask.dtype != lowp:  # an fp32 mask would make each layer's add_ a promoted copy
+        mask = mask.to(lowp)
     keys, values = k.to(lowp).transpose(-1, -2), v.to(lowp)
     step = max(1, LOWP_SCORES // (B * H * S))
     out = []
@@ -667,9 +675,11 @@ class DoeTransformer(nn.Module):
         positions: torch.Tensor | None = None,
         last_only: bool = False,
         vocab: range | None = None,
+        read: Sequence[int] | None = None,
     ) -> torch.Tensor:
         """Logits (B, T, V), or (B, 1, V) with `last_only`; only the ids of `vocab` (a range: (B, T,
-        len(vocab))) when the caller needs no others (the output layer is the widest matrix).
+        len(vocab))) when the caller needs no others (the output layer is the widest matrix), and only at
+        the positions `read` (B, len(read), ...), in that order, when the caller reads no others.
 
         With a cache, positions continue from `cache.position` and the new K/V are appended. `positions`
         (T,) or (B, T) overrides the absolute RoPE positions; the cache then continues after the last one.
@@ -686,17 +696,20 @@ class DoeTransformer(nn.Module):
         if positions is not None:
             positions = positions.to(x.device)
         cos, sin_signed = self.rotary(first, T, positions, x.device)
-        mask = _chunk_mask(start, T, x.dtype, x.device) if start > 0 else None
+        lowp = self._weight_form(T)
+        mask = _chunk_mask(start, T, _mask_dtype(x, lowp), x.device) if start > 0 else None
         # rows (.., T, 1, D) broadcast over the heads of (B, T, heads, D); one query after the cache sees
         # every key, and with no earlier tokens a chunk is plain causal
         cos, sin_signed = cos.to(x.dtype).unsqueeze(-2), sin_signed.to(x.dtype).unsqueeze(-2)
-        ctx = ForwardContext(cos, sin_signed, cache, start, mask, start == 0 and T > 1, self._weight_form(T))
+        ctx = ForwardContext(cos, sin_signed, cache, start, mask, start == 0 and T > 1, lowp)
         final = len(self.model.layers) - 1
         # the last layer computes the output of the last position alone (its keys and values of all)
         for i, layer in enumerate(self.model.layers):
             x = layer(x, ctx, i, last_only and i == final)
         if cache is not None:
             cache.advance(T, None if positions is None else int(positions.max()) + 1)
+        if read is not None:
+            x = x[:, list(read)]
         return self._logits(x, ctx.lowp, last_only, vocab)
 
     def forward_rows(self, input_ids: torch.Tensor, caches: Sequence[KVCache], last_only: bool = False,
@@ -715,8 +728,9 @@ class DoeTransformer(nn.Module):
         positions = torch.stack([torch.arange(c.position, c.position + T) for c in caches]).to(x.device)
         cos, sin_signed = self.rotary(0, T, positions, x.device)
         cos, sin_signed = cos.to(x.dtype).unsqueeze(-2), sin_signed.to(x.dtype).unsqueeze(-2)
-        rows = tuple((c, s, _chunk_mask(s, T, x.dtype, x.device)) for c, s in zip(caches, starts))
-        ctx = ForwardContext(cos, sin_signed, None, 0, None, False, self._weight_form(T), rows)
+        lowp = self._weight_form(T)
+        rows = tuple((c, s, _chunk_mask(s, T, _mask_dtype(x, lowp), x.device)) for c, s in zip(caches, starts))
+        ctx = ForwardContext(cos, sin_signed, None, 0, None, False, lowp, rows)
         for i, layer in enumerate(self.model.layers):
             x = layer(x, ctx, i)
         for c in caches:

@@ -313,6 +313,34 @@ def test_value_mean_of_a_broad_distribution_sorts_everything():
             assert nucleus_mean_id(scores, top_p) == by_full_sort(scores, top_p)
 
 
+def test_value_means_of_a_batch_are_each_rows_value_mean():
+    """nucleus_mean_ids of rows with narrow, broad and masked distributions (one whose mean falls outside
+    its allowed range: the nucleus id nearest the mean) equals each row's own value mean."""
+    from doe_ros.model.decode import NUCLEUS_TOPK, nucleus_mean_ids
+
+    gen = torch.Generator().manual_seed(1)
+    rows = [torch.randn(4 * NUCLEUS_TOPK, generator=gen) * w for w in (3.0, 0.05, 1.0)]
+    gap = torch.full((4 * NUCLEUS_TOPK,), float("-inf"))
+    gap[[10, 30]] = torch.log(torch.tensor([0.6, 0.4]))  # two allowed ids: their mean (18) is not allowed
+    rows.append(gap)
+    for top_p in (0.9, 0.3):
+        want = [nucleus_mean_id_by_row(r, top_p) for r in rows]
+        assert nucleus_mean_ids(torch.stack(rows), top_p) == want
+    assert nucleus_mean_ids(gap[None], 0.9) == [10]
+
+
+def nucleus_mean_id_by_row(scores: torch.Tensor, top_p: float) -> int:
+    """The value mean of one row, by its definition (sort every id; the nucleus id nearest the mean when the
+    mean's own id is not allowed)."""
+    p, ids = torch.sort(torch.softmax(scores, -1), descending=True)
+    keep = int((torch.cumsum(p, 0) < top_p).sum()) + 1
+    p, ids = p[:keep], ids[:keep]
+    mean = float((p * ids).sum() / p.sum())
+    if torch.isfinite(scores[round(mean)]):
+        return round(mean)
+    return int(ids[torch.argmin((ids - mean).abs())])
+
+
 def test_value_mean_plans_stay_valid(model, masks):
     act = ActionTokenizer(CFG.action, LAY)
     cache, logits, _ = _context(model, 1)

@@ -201,6 +201,24 @@ def test_trim_front_keeps_relative_positions():
         cache.trim_front(15)
 
 
+@pytest.mark.parametrize("length, n", [(40, 10), (40, 3), (40, 39), (7, 7), (30, 20)])
+def test_trim_front_moves_the_kept_slots_exactly(length, n):
+    """trim_front in blocks of n slots (a long trim) or through one copy (a short one), held slots only."""
+    from doe_ros.model.kv_cache import KVCache
+
+    cache = KVCache(TINY, max_tokens=64)
+    g = torch.Generator().manual_seed(length + n)
+    for layer in range(TINY.num_hidden_layers):
+        cache.write(layer, 0, torch.randn(1, TINY.kv_heads, length, TINY.head_dim, generator=g),
+                    torch.randn(1, TINY.kv_heads, length, TINY.head_dim, generator=g))
+    cache.advance(length)
+    want = [(k[:, :, n:length].clone(), v[:, :, n:length].clone()) for k, v in zip(cache.keys, cache.values)]
+    cache.trim_front(n)
+    assert (cache.length, cache.position) == (length - n, length)
+    for (k, v), (wk, wv) in zip(zip(cache.keys, cache.values), want):
+        assert torch.equal(k[:, :, : length - n], wk) and torch.equal(v[:, :, : length - n], wv)
+
+
 def test_truncate_rolls_back_exactly():
     model = make_model()
     x = ids(1, 12)
@@ -361,6 +379,8 @@ def test_bf16_attention_is_sdpa_with_bf16_products(kv_heads, cached, chunked, mo
     assert got.dtype == torch.float32 and got.shape == want.shape
     torch.testing.assert_close(got, want, atol=0.03, rtol=0.03)
     assert (got - want).abs().max() > 0  # bf16 products: close, not equal
+    if cached:  # the bf16 mask bf16 passes build (0 / -inf are exact in bf16): the same result, bit for bit
+        assert torch.equal(_lowp_attention(q, k, v, mask.to(torch.bfloat16), False, torch.bfloat16), got)
 
 
 def test_bf16_passes_take_the_bf16_attention(monkeypatch):
@@ -476,3 +496,13 @@ def test_vocab_range_gives_those_logits_only():
     torch.testing.assert_close(part, full[..., 10:40], atol=1e-6, rtol=1e-6)
     with pytest.raises(ValueError, match="contiguous range"):
         model(x, vocab=range(0, TINY.vocab_size + 1))
+
+
+def test_read_gives_the_logits_of_those_positions_only():
+    model = make_model().set_decode_layout()
+    x = ids(2, 9)
+    with torch.no_grad():
+        full = model(x, vocab=range(10, 40))
+        part = model(x, vocab=range(10, 40), read=[7, 0, 3])
+    assert part.shape == (2, 3, 30)
+    torch.testing.assert_close(part, full[:, [7, 0, 3]], atol=1e-6, rtol=1e-6)
