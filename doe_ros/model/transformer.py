@@ -182,6 +182,12 @@ class Rotary(nn.Module):
             tables = self._build(size, device)
         return tables
 
+    def reserve(self, end: int, device: torch.device) -> None:
+        """Build the tables for positions [0, end) now (exactly that many, unless they cover more already)."""
+        tables = self._tables
+        if tables is None or tables[0].device != device or end > tables[0].shape[0]:
+            self._build(max(end, 0 if tables is None else tables[0].shape[0]), device)
+
     def table(self, end: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
         """cos/sin tables covering positions [0, end) on `device`."""
         cos, sin, _ = self._covering(end, device)

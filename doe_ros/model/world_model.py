@@ -234,6 +234,11 @@ class DoeWorldModel:
         self.builder = SequenceBuilder(config, self.layout, text, self.action)
         self.device = transformer.lm_head.weight.device
         self.masks = VocabMasks(self.layout, transformer.config.vocab_size, self.device)
+        # A camera stream's positions climb to rebuild_position (then it re-encodes from BOS), plus one frame's
+        # turns: its RoPE table, built now, keeps a long-running node's memory flat instead of doubling it
+        # minutes into a drive (12.6 MB more at load for the built-in model, 14 MB in all).
+        self.transformer.rotary.reserve(config.rebuild_position + transformer.config.max_position_embeddings,
+                                        self.device)
         self.stream = ContextStream(self.transformer.new_cache())
         self.last_stats = CallStats()
         self.totals: dict[str, float] = {}

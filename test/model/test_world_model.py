@@ -393,6 +393,8 @@ def test_rebuild_re_encodes_from_bos_when_positions_grow():
     cfg = TINY.with_changes(rebuild_position=700)  # a 5-frame tiny context is ~540 tokens
     frames = make_frames(12, seed=9)
     a = DoeWorldModel.random_init(cfg, seed=0)
+    rope = a.transformer.rotary._tables  # built at load for every position the stream reaches
+    assert rope[0].shape[0] >= cfg.rebuild_position
     rebuilds = 0
     for n in range(1, 13):
         window = frames[max(0, n - cfg.history_frames):n]
@@ -406,6 +408,7 @@ def test_rebuild_re_encodes_from_bos_when_positions_grow():
             assert a._live_ids() == b._live_ids()
             assert torch.allclose(a.next_token_logits(), b.next_token_logits(), atol=1e-4)
     assert rebuilds >= 1
+    assert a.transformer.rotary._tables is rope  # never rebuilt larger mid-stream: memory stays flat
 
 
 # ------------------------------------------------------------------------------------------------ HF folder
