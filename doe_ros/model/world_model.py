@@ -52,6 +52,7 @@ TEXT_DIR = "text"         # TextTokenizer.save folder inside a checkpoint
 HF_TOKENIZER_DIR = "tokenizer"  # Lumina/Doe-1: tokenizer/{text_tokenizer.json, vqgan.yaml, vqgan.ckpt}
 DRAFT_TEXTS = 4   # earlier texts per turn that drafts are looked up in (sampling.draft_text)
 DRAFT_TURNS = 64  # turns remembered (answers: one per question asked), the oldest forgotten first
+TEXT_ROOM = 8  # cache slots a text turn may take beyond max_text_tokens (its SEP, the last picks fed): sizes caches
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -339,12 +340,15 @@ class DoeWorldModel:
             s = self.config.sampling
             turn = self.builder.encode_text(question) + [self.layout.sep]
             cache = self.stream.cache
-            fresh = self._fresh_context(s.answer_frames)
+            # room after the window: the describe turn and the answer (each at most max_text_tokens, plus a
+            # draft's look-ahead), and the question
+            prompt = self.builder.prompt_ids(self.config.prompts.describe)
+            fresh = self._fresh_context(s.answer_frames, len(prompt) + len(turn) + 2 * (s.max_text_tokens + TEXT_ROOM))
             if fresh is None or entry.description_ids is None:
                 self._description(entry, stats)  # at the live tip, where the frame's description is made
             if fresh is not None:  # the newest frames afresh, the description, then the question
                 cache, ids = fresh
-                turn = ids + self.builder.prompt_ids(self.config.prompts.describe) + entry.description_ids + turn
+                turn = ids + prompt + entry.description_ids + turn
             logits = self._feed_task(turn, stats, cache)
             return self._generate_text(logits, SampleSpec(s.answer_temperature, s.answer_top_k), entry,
                                        "answer:" + question, stats, cache)
@@ -390,12 +394,13 @@ class DoeWorldModel:
         with self._lock:
             stats = self._begin("imagine")
             entry = self._sync(frames, stats)
-            cache, fresh = self._imagine_context()
             config, gen = self.config, self._generator(entry, "imagine")
             s = config.sampling
             n = s.imagine_frames
             # with imagine_sliding: the newest frames' (image ids, plan turn after it), real then imagined
             spans = self._frame_spans(n) if s.imagine_sliding and n else None
+            # a fresh context holds one imagined frame when sliding (each next one gets its own), else all
+            cache, fresh = self._imagine_context((1 if spans is not None else len(actions)) * self._frame_tokens())
         t0 = time.perf_counter()
         if fresh:
             feed(self.transformer, cache, fresh)
@@ -409,8 +414,8 @@ class DoeWorldModel:
             if spans is not None:
                 spans[-1] = (spans[-1][0], turn)
                 if k > 0:  # the frame after an imagined one: the newest n frames afresh, as the task trains
-                    cache = self.transformer.new_cache(dtype=cache.dtype)
                     ids = self._window_ids(spans[-n:]) + b.prompt_ids(b.draw_prompt(False))
+                    cache = self._window_cache(len(ids) + self._frame_tokens(), cache.dtype)
             stats.tokens_prompt += len(ids)
             block, _ = generate_image(self.transformer, cache, None, self.masks, h_w[0], h_w[1],
                                       config.size_token_unit,
@@ -445,7 +450,7 @@ class DoeWorldModel:
         with self._lock:
             stats = self._begin("score_next_frame")
             self._sync(frames, stats)
-            cache, fresh = self._imagine_context()
+            cache, fresh = self._imagine_context(self._frame_tokens())
         if fresh:
             feed(self.transformer, cache, fresh)
         b = self.builder
@@ -466,26 +471,41 @@ class DoeWorldModel:
             predicted=self.layout.ids_to_codes(logp.argmax(-1) + window.start).reshape(h, w),
             logprob=logp.gather(1, ids[:, None]).reshape(h, w))
 
-    def _imagine_context(self) -> tuple[KVCache, list[int]]:
+    def _imagine_context(self, room: int) -> tuple[KVCache, list[int]]:
         """(cache, ids still to feed into it) that imagination starts from, ending with the live context's last
         image (call under the lock; feed the ids outside it). A fork of the live context (the what-if leaves it
         untouched), or, when `sampling.imagine_frames` keeps fewer frames than it holds, `_fresh_context`."""
-        fresh = self._fresh_context(self.config.sampling.imagine_frames)
+        fresh = self._fresh_context(self.config.sampling.imagine_frames, room)
         if fresh is not None:
             return fresh
         cache = self.stream.cache.fork()
         cache.truncate(self.stream.image_end)  # the fork's tip: the image
         return cache, []
 
-    def _fresh_context(self, n: int) -> tuple[KVCache, list[int]] | None:
+    def _fresh_context(self, n: int, room: int) -> tuple[KVCache, list[int]] | None:
         """A new cache and the ids that encode the live context's newest `n` frames in it from BOS, up to the
         last image: the layout of a task's training example of n frames (the first kept frame under the
         first-image prompt, positions from 0; the live context's kept frames were encoded after older ones).
-        None when n is 0 or keeps every frame held. Call under the lock."""
+        None when n is 0 or keeps every frame held. The cache is sized for the ids and `room` more tokens (it
+        grows if a turn needs more). Call under the lock."""
         st = self.stream
         if n <= 0 or n >= len(st.frames):
             return None
-        return self.transformer.new_cache(dtype=st.cache.dtype), self._window_ids(self._frame_spans(n))
+        ids = self._window_ids(self._frame_spans(n))
+        return self._window_cache(len(ids) + room, st.cache.dtype), ids
+
+    def _window_cache(self, tokens: int, dtype: torch.dtype) -> KVCache:
+        """A cache for a window's `tokens` tokens, sized for them rather than for max_position_embeddings: a
+        real checkpoint's full-length cache takes gigabytes (the built-in model's 24 MB), and imagination
+        allocates one per imagined frame."""
+        return self.transformer.new_cache(max_tokens=tokens, dtype=dtype)
+
+    def _frame_tokens(self) -> int:
+        """The most tokens one frame adds to a window: the plan turn that leads to it, its draw prompt, its
+        image block and SEP."""
+        b = self.builder
+        prompt = max(len(b.prompt_ids(b.draw_prompt(first))) for first in (True, False))
+        return len(b.plan_turn_ids(np.zeros(3))) + prompt + self.config.image_block_len() + 1
 
     def _frame_spans(self, n: int) -> list[tuple[list[int], list[int] | None]]:
         """(image ids, plan turn after it) of the live context's newest `n` frames; the tip frame's plan turn is

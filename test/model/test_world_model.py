@@ -520,6 +520,27 @@ def test_next_frame_scores_agree_with_greedy_imagination():
         model.next_frame_scores(frames, MOTION[:2], drawn[0])
 
 
+@pytest.mark.parametrize("sliding", [True, False])
+def test_imagination_caches_are_sized_for_their_window(sliding, monkeypatch):
+    """A fresh imagination context (imagine_frames) is sized for the window and the frames drawn in it, not
+    for max_position_embeddings tokens, and never has to grow while they are drawn."""
+    model = DoeWorldModel.random_init(TINY, seed=4)
+    model.config = model.config.with_changes(sampling=replace(model.config.sampling, imagine_frames=2,
+                                                              imagine_sliding=sliding))
+    frames = make_frames(4, seed=8)
+    model.describe(frames)  # the live context first: its cache is the full-length one
+    made = []
+    real = model.transformer.new_cache
+    monkeypatch.setattr(model.transformer, "new_cache",
+                        lambda *a, **k: made.append((cache := real(*a, **k), cache.capacity)) or cache)
+    model.imagine(frames, np.array([[4.0, 0.0, 0.0], [8.0, 0.1, 0.0], [12.0, 0.2, 0.0]]))
+    windows = [(c, cap) for c, cap in made if c.length > TINY.image_block_len()]  # not guidance's image-only caches
+    assert len(windows) == (3 if sliding else 1)
+    for cache, capacity in windows:
+        assert cache.capacity == capacity  # the bound held: no growth (a copy of the whole cache) mid-frame
+        assert capacity - cache.length < model._frame_tokens()  # room left: less than one more frame
+
+
 def test_imagine_frames_encodes_the_newest_frames_afresh():
     """sampling.imagine_frames 2 on a 4-frame context imagines what a model given only the newest 2 frames does
     (BOS, the first-image prompt, positions from 0: the imagine task's training layout), and leaves the live
