@@ -5,7 +5,8 @@ process, on the executor `run_nodes` gives them (`bringup.make_executor`), again
 10 Hz odometry (published from a second process, as a camera driver would) for `--duration` seconds after
 a warm-up, and reports per node the latency (image receipt -> publish) p50/p95, frames
 received/processed/dropped, the session's shared-work counters, and the process RSS after warm-up and at
-the end. Before the camera starts, the first node's model task is timed alone on the same frames
+the end. For the planner also what a consumer of /doe/plan sees: from the image's publication (its stamp)
+to the plan's arrival in the camera process (`stamp_to_plan_p50_ms` / `_p95_ms`, DDS both ways included). Before the camera starts, the first node's model task is timed alone on the same frames
 (`model_alone`: no camera, executor or DDS), so a run's latencies can be set beside what the model costs
 on the CPU that day; `model_calls` has the means of the calls in the nodes, with `caller_waiting_pct`, the
 share of their time the model thread was off the CPU (with one model thread: waiting for the GIL or a
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import queue
 import sys
 import tempfile
 import threading
@@ -29,6 +31,7 @@ import numpy as np
 
 NS = 1_000_000_000
 RSS_EVERY_S = 10.0
+SENT_KEPT = 900  # image stamps the camera remembers to time plans by (30 s at 30 Hz)
 ALONE_S = 5.0  # seconds of model calls timed alone, after the history filled
 
 
@@ -41,6 +44,9 @@ def rss_bytes() -> int:
 class SyntheticCamera:
     """Publishes rgb8 frames at `rate` Hz and odometry at 10 Hz on a simulated clock, from its own process
     (a camera driver is another process on a vehicle: in the nodes' process it would compete for their GIL).
+    It also subscribes to the planner's /doe/plan, whose header carries the image stamp, and times each plan
+    from the moment that image was published to the moment the plan arrived back (`plan_latencies`): the
+    image stamp -> output latency a consumer of the plan sees, DDS both ways included.
     """
 
     def __init__(self, rate: float, hw: tuple[int, int], frames: list[np.ndarray] | None, subscribers: int):
@@ -52,32 +58,48 @@ class SyntheticCamera:
         ctx = mp.get_context("spawn")
         self.ready, self.go, self.stop = ctx.Event(), ctx.Event(), ctx.Event()
         self._published = ctx.Value("l", 0)
+        self._plans = ctx.Queue()  # the camera's (arrival, latency) pairs, sent once as it stops
+        self._plan_times: list[tuple[float, float]] | None = None
         self.process = ctx.Process(target=_camera_main, daemon=True,
-                                   args=(rate, frames, subscribers, self.ready, self.go, self.stop, self._published))
+                                   args=(rate, frames, subscribers, self.ready, self.go, self.stop, self._published,
+                                         self._plans))
 
     @property
     def published(self) -> int:
         """Images published so far."""
         return int(self._published.value)
 
+    def plan_latencies(self, start: float, end: float) -> list[float]:
+        """Image publish -> plan arrival (s) of the plans that arrived between monotonic `start` and `end`
+        (after `close`)."""
+        return [lat for t, lat in self._plan_times or [] if start <= t <= end]
+
     def close(self) -> None:
         self.stop.set()
         self.go.set()
+        if self._plan_times is None and self.process.is_alive():
+            try:  # drained before the join: a process that put into a queue waits until it is read
+                self._plan_times = self._plans.get(timeout=10)
+            except queue.Empty:
+                self._plan_times = []
         self.process.join(10)
         if self.process.is_alive():
             self.process.kill()
 
 
-def _camera_main(rate, frames, subscribers, ready, go, stop, published) -> None:
-    """The camera process: wait until `subscribers` nodes subscribed (`ready`), start on `go`, publish."""
+def _camera_main(rate, frames, subscribers, ready, go, stop, published, plans) -> None:
+    """The camera process: wait until `subscribers` nodes subscribed (`ready`), start on `go`, publish; time
+    the plans that come back (sent on `plans` as it stops)."""
     import rclpy
     from nav_msgs.msg import Odometry
+    from nav_msgs.msg import Path as PathMsg
     from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from sensor_msgs.msg import Image
 
     from doe_ros.ros.camera_node import CAMERA_QOS, OUTPUT_QOS
-    from doe_ros.ros.convert import ns_to_time
+    from doe_ros.ros.convert import ns_to_time, time_to_ns
     from doe_ros.ros.image_conv import rgb_to_image
 
     context = Context()
@@ -85,6 +107,18 @@ def _camera_main(rate, frames, subscribers, ready, go, stop, published) -> None:
     node = Node("bench_camera", context=context)
     image_pub = node.create_publisher(Image, "/camera/front/image_raw", CAMERA_QOS)
     odom_pub = node.create_publisher(Odometry, "/odom", OUTPUT_QOS)
+    sent: dict[int, float] = {}  # image stamp -> when it was published (monotonic, the newest SENT_KEPT)
+    arrivals: list[tuple[float, float]] = []
+
+    def on_plan(msg) -> None:
+        now = time.monotonic()
+        t = sent.get(time_to_ns(msg.header.stamp))
+        if t is not None:
+            arrivals.append((now, now - t))
+
+    node.create_subscription(PathMsg, "/doe/plan", on_plan, OUTPUT_QOS)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
     try:
         while image_pub.get_subscription_count() < subscribers and not stop.is_set():
             time.sleep(0.05)
@@ -104,10 +138,16 @@ def _camera_main(rate, frames, subscribers, ready, go, stop, published) -> None:
                 odom.pose.pose.orientation.w = 1.0
                 odom_pub.publish(odom)
             image_pub.publish(rgb_to_image(frames[i % len(frames)], ns_to_time(stamp), "camera_front"))
+            sent[stamp] = time.monotonic()
+            if len(sent) > SENT_KEPT:
+                del sent[next(iter(sent))]
             published.value += 1
             i += 1
-            stop.wait(max(0.0, start + i / rate - time.monotonic()))
+            while not stop.is_set() and (left := start + i / rate - time.monotonic()) > 0:
+                executor.spin_once(timeout_sec=left)  # plans come back between frames
     finally:
+        plans.put(arrivals)
+        executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
 
@@ -249,6 +289,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
         elapsed = time.monotonic() - t0
         published = camera.published - published0
         camera.close()
+        plan_times = camera.plan_latencies(t0, t0 + elapsed)
         forms = nodes[0].session.numerics
         report = {
             "model": nodes[0].session.model_name, "model_load_s": round(load_s, 2), "duration_s": round(elapsed, 1),
@@ -279,6 +320,11 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
                 "errors": c["errors"] - b["errors"],
                 "outputs_per_s": round((c["processed"] - b["processed"]) / elapsed, 3),
             }
+        if plan_times:  # what a consumer of /doe/plan sees: image stamp (its publication) -> the plan's arrival
+            report["nodes"]["planner"].update(
+                stamp_to_plan_p50_ms=round(float(np.percentile(plan_times, 50)) * 1e3, 1),
+                stamp_to_plan_p95_ms=round(float(np.percentile(plan_times, 95)) * 1e3, 1),
+                plans_timed=len(plan_times))
         return report
     finally:
         spinner.stop()
