@@ -568,15 +568,16 @@ def decode_plan(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor,
     window = slice(bins.start, bins.stop)
     slot_masks = (None, masks.xy[window], masks.xy[window], masks.yaw[window], None)
 
-    def pick(scores: torch.Tensor, slot: int) -> int:
-        return bins.start + sample(scores, slot_masks[slot], spec, None)
-
     def pick_all(rows: torch.Tensor, slots: list[int]) -> list[int]:
-        """`pick` of each row in one batched call (sample() of one row per value would cost 15 calls)."""
+        """The bin id of each (window) row of scores in its slot's range, in one batched call: the argmax, or
+        the nucleus mean with `value_mean` (what `sample` picks with this spec, for all 15 values at once)."""
         allowed = torch.stack([slot_masks[slot] for slot in slots])
         scores = rows.float().masked_fill(~allowed, float("-inf"))
         picks = nucleus_mean_ids(scores, top_p) if value_mean else scores.argmax(-1).tolist()
         return [bins.start + i for i in picks]
+
+    def pick(scores: torch.Tensor, slot: int) -> int:
+        return pick_all(scores[None], [slot])[0]
 
     # the masks whose logits are read: the value slots (x, y, yaw); BOA/EOA slots are written as anchors
     value_masks = [j for j in range(len(mask_ids)) if slot_masks[j % TOKENS_PER_WAYPOINT] is not None]

@@ -564,14 +564,14 @@ def _lowp_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: tor
     SDPA's CPU kernel is no faster for bf16 inputs than for fp32 ones. The scores stay bf16 (the mask's
     0 / -inf add exactly there); the softmax sums in fp32. The query groups of a kv head (GQA) share one
     product. Queries go in chunks whose scores hold at most LOWP_SCORES elements (32 MiB in bf16): a long
-    prompt of a large model never holds all of its (heads, T, S) scores at once, as SDPA's kernel does not."""
+    prompt of a large model never holds all of its (heads, T, S) scores at once, as SDPA's kernel does not.
+    The mask should be bf16 too (`_mask_dtype`: the forward builds it so, once per pass): an fp32 one gives
+    the same result, but turns each layer's in-place add into a promoted copy of the score block."""
     B, T, H, D = q.shape
     KV, S = k.shape[1], k.shape[2]
     G = H // KV
     if causal and mask is None:
         mask = _chunk_mask(S - T, T, lowp, q.device)
-    elif mask is not None and mask.dtype != lowp:  # an fp32 mask would make each layer's add_ a promoted copy
-        mask = mask.to(lowp)
     keys, values = k.to(lowp).transpose(-1, -2), v.to(lowp)
     step = max(1, LOWP_SCORES // (B * H * S))
     out = []
