@@ -414,6 +414,48 @@ class SequenceBuilder:
 # Loss
 
 
+def loss_targets(labels: torch.Tensor, weights: torch.Tensor | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(B, T) labels (and weights) -> (rows, targets, w): `rows` (B, T) bool marks the positions whose
+    logits the loss reads (the next position has a label: `labels[t]` is the target of `logits[t - 1]`),
+    `targets` (N,) and `w` (N,) are their targets and weights in row-major order (w = 1 without weights).
+
+    A training pass computes the output layer at `rows` alone (`DoeTransformer.forward(read=rows)`): about
+    a quarter of the positions of a task-mix batch, where the output layer is the widest matrix."""
+    rows = torch.zeros_like(labels, dtype=torch.bool)
+    rows[:, :-1] = labels[:, 1:] != IGNORE
+    targets = labels[:, 1:][rows[:, :-1]]
+    w = torch.ones(targets.shape, device=labels.device) if weights is None else weights[:, 1:][rows[:, :-1]].float()
+    return rows, targets, w
+
+
+def packed_loss(logits: torch.Tensor, targets: torch.Tensor, w: torch.Tensor,
+                z_loss_weight: float = 1e-5) -> tuple[torch.Tensor, dict[str, float]]:
+    """`doe_loss` over the labelled positions alone: logits (N, V) of the `rows` of `loss_targets`, with
+    its `targets` and `w` -> (loss, stats)."""
+    if logits.dim() != 2 or logits.shape[0] != targets.shape[0]:
+        raise ValueError(f"packed_loss: expected logits (N, V) for {targets.shape[0]} targets, "
+                         f"got {tuple(logits.shape)}")
+    flat = logits.float()
+    ce = F.cross_entropy(flat, targets, reduction="none")
+    n = torch.tensor(float(targets.shape[0]), device=flat.device)
+    ce_loss = (ce * w).sum() / w.sum().clamp_min(1e-8)
+    z = torch.logsumexp(flat, dim=-1).pow(2).sum() / n.clamp_min(1)
+    loss = ce_loss + z_loss_weight * z
+    with torch.no_grad():
+        heavy = w > 1.0  # the up-weighted (action) positions
+        stats = {
+            "loss": float(loss),
+            "ce_weighted": float(ce_loss),
+            "ce": float(ce.sum() / n.clamp_min(1)),
+            "z_loss": float(z),
+            "action_ce": float((ce * heavy).sum() / heavy.sum().clamp_min(1)),
+            "tokens": int(n),
+            "action_tokens": int(heavy.sum()),
+        }
+    return loss, stats
+
+
 def doe_loss(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor | None = None,
              z_loss_weight: float = 1e-5) -> tuple[torch.Tensor, dict[str, float]]:
     """Weighted next-token cross-entropy + z-loss (reference 1.8) -> (loss, stats).
@@ -421,36 +463,10 @@ def doe_loss(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor |
     `labels[b, t]` is the target of `logits[b, t - 1]` (the shift happens here). The cross-entropy is
     the weighted mean `sum(w * ce) / sum(w)` over labelled positions, so x5 action weights raise the
     share of action tokens without changing the loss scale; z-loss = mean over labelled positions of
-    `logsumexp(logits)^2`, as in Lumina-mGPT.
+    `logsumexp(logits)^2`, as in Lumina-mGPT. The same as `packed_loss` of the labelled positions' logits.
     """
     if logits.dim() != 3 or labels.shape != logits.shape[:2]:
         raise ValueError(f"doe_loss: expected logits (B, T, V) and labels (B, T), got "
                          f"{tuple(logits.shape)} and {tuple(labels.shape)}")
-    shift_logits = logits[:, :-1].float()
-    shift_labels = labels[:, 1:]
-    valid = shift_labels != IGNORE
-    if weights is None:
-        w = valid.float()
-    else:
-        w = weights[:, 1:].float() * valid
-    flat = shift_logits.reshape(-1, shift_logits.shape[-1])
-    ce = F.cross_entropy(flat, shift_labels.reshape(-1), ignore_index=IGNORE, reduction="none")
-    ce = ce.view_as(shift_labels)
-    n = valid.sum()
-    denom = w.sum().clamp_min(1e-8)
-    ce_loss = (ce * w).sum() / denom
-    lse = torch.logsumexp(shift_logits, dim=-1)
-    z = (lse.pow(2) * valid).sum() / n.clamp_min(1)
-    loss = ce_loss + z_loss_weight * z
-    with torch.no_grad():
-        heavy = valid & (w > 1.0)  # the up-weighted (action) positions
-        stats = {
-            "loss": float(loss),
-            "ce_weighted": float(ce_loss),
-            "ce": float((ce * valid).sum() / n.clamp_min(1)),
-            "z_loss": float(z),
-            "action_ce": float((ce * heavy).sum() / heavy.sum().clamp_min(1)),
-            "tokens": int(n),
-            "action_tokens": int(heavy.sum()),
-        }
-    return loss, stats
+    rows, targets, w = loss_targets(labels, weights)
+    return packed_loss(logits[rows], targets, w, z_loss_weight)

@@ -681,11 +681,13 @@ class DoeTransformer(nn.Module):
         positions: torch.Tensor | None = None,
         last_only: bool = False,
         vocab: range | None = None,
-        read: Sequence[int] | None = None,
+        read: Sequence[int] | torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Logits (B, T, V), or (B, 1, V) with `last_only`; only the ids of `vocab` (a range: (B, T,
         len(vocab))) when the caller needs no others (the output layer is the widest matrix), and only at
-        the positions `read` (B, len(read), ...), in that order, when the caller reads no others.
+        the positions `read` when the caller reads no others: positions of every row (B, len(read), ...),
+        in that order, or a (B, T) bool mask (N, ...), its True positions in row-major order (training:
+        `sequence.loss_targets`).
 
         With a cache, positions continue from `cache.position` and the new K/V are appended. `positions`
         (T,) or (B, T) overrides the absolute RoPE positions; the cache then continues after the last one.
@@ -714,7 +716,9 @@ class DoeTransformer(nn.Module):
             x = layer(x, ctx, i, last_only and i == final)
         if cache is not None:
             cache.advance(T, None if positions is None else int(positions.max()) + 1)
-        if read is not None:
+        if isinstance(read, torch.Tensor) and read.dtype == torch.bool:
+            x = x[read]
+        elif read is not None:
             x = x[:, list(read)]
         return self._logits(x, ctx.lowp, last_only, vocab)
 

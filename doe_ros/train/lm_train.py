@@ -2,8 +2,9 @@
 
 Per optimizer step: the global batch is cut into micro-batches (distributed.GlobalBatchSampler), each rank
 runs its share with gradient accumulation (DDP syncs on the last one only), the loss is the sequence
-module's `doe_loss` (weighted CE with actions x5, plus z-loss 1e-5), then grad clipping and AdamW with a
-cosine schedule. bf16 autocast on CUDA, fp32 on CPU (bf16 autocast there too with dtype bfloat16).
+module's Doe-1 loss (weighted CE with actions x5, plus z-loss 1e-5; `sequence.packed_loss`, the output
+layer computed at the labelled positions alone), then grad clipping and AdamW with a cosine schedule.
+bf16 autocast on CUDA, fp32 on CPU (bf16 autocast there too with dtype bfloat16).
 Checkpoints are folders: the DoeWorldModel files (`save_pretrained`), `trainer_state.json` (step + the train
 config), `optimizer.pt` (tensors only, loaded with weights_only=True) and one `rng-rank{r}.pt` per rank.
 Resuming refuses a checkpoint whose architecture differs from the run's config and names the first
@@ -33,7 +34,7 @@ from tqdm import tqdm
 from doe_ros.errors import UserError, check_known
 from doe_ros.model.action import freeze_rows, frozen_row_ids, frozen_rows
 from doe_ros.model.config import DoeConfig
-from doe_ros.model.sequence import IGNORE, TokenSequence, collate, doe_loss
+from doe_ros.model.sequence import IGNORE, TokenSequence, collate, loss_targets, packed_loss
 from doe_ros.model.text import TextTokenizer
 from doe_ros.model.transformer import TransformerConfig
 from doe_ros.model.vq import VQGAN
@@ -281,13 +282,15 @@ def autocast(env: DistEnv, dtype: str):
 
 
 @torch.no_grad()
-def task_stats(logits: torch.Tensor, labels: torch.Tensor, weights: torch.Tensor, tasks: list[str],
-               z_loss_weight: float) -> dict[str, tuple[float, int]]:
-    """task -> (summed token CE, labelled tokens) of the rows serving it."""
+def task_stats(logits: torch.Tensor, targets: torch.Tensor, w: torch.Tensor, rows: torch.Tensor,
+               tasks: list[str], z_loss_weight: float) -> dict[str, tuple[float, int]]:
+    """task -> (summed token CE, labelled tokens) of the batch rows serving it; `logits`, `targets`, `w` and
+    `rows` as `packed_loss` and `loss_targets` give them (the labelled positions of the batch alone)."""
+    owner = rows.nonzero()[:, 0]  # the batch row of each labelled position
     out = {}
     for task in sorted(set(tasks)):
-        rows = torch.tensor([i for i, t in enumerate(tasks) if t == task], device=logits.device)
-        _, s = doe_loss(logits[rows], labels[rows], weights[rows], z_loss_weight)
+        keep = torch.tensor([t == task for t in tasks], device=rows.device)[owner]
+        _, s = packed_loss(logits[keep], targets[keep], w[keep], z_loss_weight)
         out[task] = (s["ce"] * s["tokens"], s["tokens"])
     return out
 
@@ -378,10 +381,11 @@ class Trainer:
             ids, labels, weights = ids.to(env.device), labels.to(env.device), weights.to(env.device)
             last = k == len(micro) - 1
             sync = contextlib.nullcontext() if last or not env.distributed else self.net.no_sync()
+            rows, targets, w = loss_targets(labels, weights)
             with sync:
                 with autocast(env, cfg.dtype):
-                    logits = self.net(ids)
-                loss, stats = doe_loss(logits, labels, weights, self.z_loss_weight)
+                    logits = self.net(ids, read=rows)  # the output layer only where the loss reads it
+                loss, stats = packed_loss(logits, targets, w, self.z_loss_weight)
                 (loss / len(micro)).backward()
             sums["loss"] += stats["loss"] / len(micro)  # the optimised objective: mean over micro-batches
             sums["ce_weighted"] += stats["ce_weighted"] / len(micro)
@@ -390,7 +394,7 @@ class Trainer:
             sums["labelled"] += stats["tokens"]
             sums["action_sum"] += stats["action_ce"] * stats["action_tokens"]
             sums["action_tokens"] += stats["action_tokens"]
-            for t, (ce_sum, n) in task_stats(logits.detach(), labels, weights, tasks, self.z_loss_weight).items():
+            for t, (ce_sum, n) in task_stats(logits.detach(), targets, w, rows, tasks, self.z_loss_weight).items():
                 per_task[t][0] += ce_sum
                 per_task[t][1] += n
             tokens += _ntokens(ids, labels, self.pad)
@@ -442,12 +446,14 @@ class Trainer:
             ids, labels, weights = (x.to(env.device) for x in collate(list(seqs), self.pad))
             with autocast(env, self.cfg.dtype):
                 logits = self.model.transformer(ids)
-            _, s = doe_loss(logits, labels, weights, self.z_loss_weight)
+            rows, targets, w = loss_targets(labels, weights)
+            flat = logits[rows]
+            _, s = packed_loss(flat, targets, w, self.z_loss_weight)
             ce_sum += s["ce"] * s["tokens"]
             n_tok += s["tokens"]
             act_sum += s["action_ce"] * s["action_tokens"]
             n_act += s["action_tokens"]
-            for t, (cs, c) in task_stats(logits, labels, weights, list(tasks), self.z_loss_weight).items():
+            for t, (cs, c) in task_stats(flat, targets, w, rows, list(tasks), self.z_loss_weight).items():
                 per_task[t][0] += cs
                 per_task[t][1] += c
             for b, (task, seq) in enumerate(zip(tasks, seqs)):

@@ -9,7 +9,8 @@ import torch
 from doe_ros.model.action import ActionTokenizer
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.pose import poses_to_steps, steps_to_poses
-from doe_ros.model.sequence import IGNORE, SeqFrame, SequenceBuilder, collate, doe_loss
+from doe_ros.model.sequence import (IGNORE, SeqFrame, SequenceBuilder, collate, doe_loss, loss_targets,
+                                    packed_loss)
 from doe_ros.model.text import TextTokenizer
 
 CORPUS = ["A white car is 12 m ahead in the left lane.", "Keep the lane and slow down.",
@@ -204,3 +205,28 @@ def test_doe_loss_weighting_shift_and_z_loss(builder):
     assert float(best) < 1e-6 and st["ce"] < 1e-6
     with pytest.raises(ValueError, match="logits"):
         doe_loss(logits[0], labels, weights)
+
+
+def test_packed_loss_is_doe_loss_of_the_labelled_positions(builder):
+    """Training computes the output layer at the labelled positions alone: the same loss, stats and
+    gradients as the loss over every position's logits."""
+    seqs = [builder.plan(_frames(builder, 2)), builder.plan(_frames(builder, 1))]
+    ids, labels, weights = collate(seqs, builder.layout.pad)
+    V = builder.config.transformer.vocab_size
+    logits = torch.randn(2, ids.shape[1], V, generator=torch.Generator().manual_seed(1), requires_grad=True)
+    rows, targets, w = loss_targets(labels, weights)
+    assert int(rows.sum()) == int((labels != IGNORE).sum()) and not bool(rows[:, -1].any())
+    assert targets.tolist() == labels[:, 1:][labels[:, 1:] != IGNORE].tolist()
+    whole, st_whole = doe_loss(logits, labels, weights)
+    (g_whole,) = torch.autograd.grad(whole, logits)
+    part = logits[rows].detach().requires_grad_(True)
+    packed, st_packed = packed_loss(part, targets, w)
+    (g_part,) = torch.autograd.grad(packed, part)
+    torch.testing.assert_close(packed, whole, atol=1e-6, rtol=1e-6)
+    assert st_packed.keys() == st_whole.keys()
+    for k in st_whole:
+        assert st_packed[k] == pytest.approx(st_whole[k], rel=1e-6)
+    torch.testing.assert_close(g_part, g_whole[rows], atol=1e-9, rtol=1e-6)
+    assert float(g_whole[~rows].abs().max()) == 0.0  # the other positions' logits get no gradient at all
+    with pytest.raises(ValueError, match="packed_loss"):
+        packed_loss(part[:-1], targets, w)

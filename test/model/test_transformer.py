@@ -506,3 +506,12 @@ def test_read_gives_the_logits_of_those_positions_only():
         part = model(x, vocab=range(10, 40), read=[7, 0, 3])
     assert part.shape == (2, 3, 30)
     torch.testing.assert_close(part, full[:, [7, 0, 3]], atol=1e-6, rtol=1e-6)
+    # a (B, T) bool mask: its True positions, row-major (the labelled positions of a training batch)
+    mask = torch.zeros(2, 9, dtype=torch.bool)
+    mask[0, [1, 4]] = True
+    mask[1, [0, 8]] = True
+    with torch.no_grad():
+        masked = model(x, read=mask)
+        whole = model(x)
+    assert masked.shape == (4, whole.shape[-1])
+    torch.testing.assert_close(masked, whole[mask], atol=1e-6, rtol=1e-6)
