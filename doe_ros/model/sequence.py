@@ -438,19 +438,19 @@ def packed_loss(logits: torch.Tensor, targets: torch.Tensor, w: torch.Tensor,
                          f"got {tuple(logits.shape)}")
     flat = logits.float()
     ce = F.cross_entropy(flat, targets, reduction="none")
-    n = torch.tensor(float(targets.shape[0]), device=flat.device)
+    n = targets.shape[0]
     ce_loss = (ce * w).sum() / w.sum().clamp_min(1e-8)
-    z = torch.logsumexp(flat, dim=-1).pow(2).sum() / n.clamp_min(1)
+    z = torch.logsumexp(flat, dim=-1).pow(2).sum() / max(n, 1)
     loss = ce_loss + z_loss_weight * z
     with torch.no_grad():
         heavy = w > 1.0  # the up-weighted (action) positions
         stats = {
             "loss": float(loss),
             "ce_weighted": float(ce_loss),
-            "ce": float(ce.sum() / n.clamp_min(1)),
+            "ce": float(ce.sum() / max(n, 1)),
             "z_loss": float(z),
             "action_ce": float((ce * heavy).sum() / heavy.sum().clamp_min(1)),
-            "tokens": int(n),
+            "tokens": n,
             "action_tokens": int(heavy.sum()),
         }
     return loss, stats

@@ -399,8 +399,9 @@ class DoeWorldModel:
             n = s.imagine_frames
             # with imagine_sliding: the newest frames' (image ids, plan turn after it), real then imagined
             spans = self._frame_spans(n) if s.imagine_sliding and n else None
+            frame_tokens = self._frame_tokens()
             # a fresh context holds one imagined frame when sliding (each next one gets its own), else all
-            cache, fresh = self._imagine_context((1 if spans is not None else len(actions)) * self._frame_tokens())
+            cache, fresh = self._imagine_context((1 if spans is not None else len(actions)) * frame_tokens)
         t0 = time.perf_counter()
         if fresh:
             feed(self.transformer, cache, fresh)
@@ -415,7 +416,7 @@ class DoeWorldModel:
                 spans[-1] = (spans[-1][0], turn)
                 if k > 0:  # the frame after an imagined one: the newest n frames afresh, as the task trains
                     ids = self._window_ids(spans[-n:]) + b.prompt_ids(b.draw_prompt(False))
-                    cache = self._window_cache(len(ids) + self._frame_tokens(), cache.dtype)
+                    cache = self._window_cache(len(ids) + frame_tokens, cache.dtype)
             stats.tokens_prompt += len(ids)
             block, _ = generate_image(self.transformer, cache, None, self.masks, h_w[0], h_w[1],
                                       config.size_token_unit,

@@ -48,5 +48,5 @@ def test_grow_refuses_a_layer_the_model_has_not(tmp_path):
     src = DoeWorldModel.random_init(DoeConfig.tiny(), seed=0).save_pretrained(tmp_path / "tiny")
     with pytest.raises(SystemExit, match="--after needs layer indices"):
         _tool().main([str(src), str(tmp_path / "grown"), "--after", "99"])
-    with pytest.raises(SystemExit, match="no config.json"):
+    with pytest.raises(SystemExit, match="missing .*config.json"):
         _tool().main([str(tmp_path), str(tmp_path / "grown"), "--after", "0"])
