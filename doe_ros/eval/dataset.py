@@ -27,7 +27,8 @@ with its episode history (up to the model's `history_frames`, never across episo
 Writes `metrics.json` (and `report.md` with plots) into --out and prints the headline numbers as JSON;
 vqa also writes `predictions.jsonl`, one line per sample: its generated description and action in words,
 each scored question with the model's answer, and their references (to read what the model said, e.g. two
-models side by side).
+models side by side); planning with a model writes one too: each sample's plan beside the expert's, and why it
+collides (`collision_kind`: another way, ahead of or behind the expert; null when it does not).
 """
 
 from __future__ import annotations
@@ -57,7 +58,7 @@ TEACHER_FORCED = ("teacher_forced_", "model_teacher_forced", ("code_match", "nll
 DESCRIPTION_FACTS = ("lane_index", "lane_count", "lead_present", "lead_distance", "lead_rel_speed")
 ACTION_FACTS = ("action",)      # stated by the action-in-words turn that follows the description
 CONFUSION_FACTS = ("action", "lane_count")  # exact-match facts whose confusion table the vqa report shows
-PREDICTIONS = "predictions"              # vqa: the per-sample outputs; written apart from metrics.json
+PREDICTIONS = "predictions"              # vqa, planning: the per-sample outputs; written apart from metrics.json
 PREDICTIONS_FILE = "predictions.jsonl"
 # (and metrics.facts.LEAD_STATE: none / far / near, derived from the lead sentence)
 CHUNKS_PER_WORKER = 4           # work items per worker: a balanced pool without losing context reuse
@@ -372,6 +373,7 @@ def load_model_info(cfg: EvalConfig) -> dict:
 
 def _score_planning(source: SampleSource, results: list[dict], cfg: EvalConfig) -> dict:
     from doe_ros.eval.metrics.planning import (  # no torch import for baselines
+        COLLIDED_CONVENTIONS,
         CONVENTIONS,
         TRACK_CONVENTIONS,
         PlanningAccumulator,
@@ -379,19 +381,28 @@ def _score_planning(source: SampleSource, results: list[dict], cfg: EvalConfig) 
 
     names = ["constant_velocity", "expert"] + (["model"] if any("model" in r for r in results) else [])
     accs = {name: PlanningAccumulator() for name in names}
+    predictions = []
     for r in results:
         s = source[r["index"]]
         gt, valid, agents, group = s.future_plan[None], s.future_valid[None], [list(s.agents)], [s.scenario]
         plans = {"constant_velocity": r["cv"], "expert": s.future_plan, "model": r.get("model")}
         for name, acc in accs.items():
             acc.add(plans[name][None], gt, valid, agents, group)
+        if "model" in accs:
+            scored = bool(np.all(s.future_valid))
+            predictions.append({"index": int(r["index"]), "scenario": s.scenario, "scored": scored,
+                                "collision": accs["model"].last_kind() if scored else None,
+                                "plan": np.round(plans["model"], 3).tolist(),
+                                "expert": np.round(s.future_plan, 3).tolist()})
     out = {"planning": {name: acc.compute() for name, acc in accs.items()},
-           "conventions": {**CONVENTIONS, **TRACK_CONVENTIONS},
+           "conventions": {**CONVENTIONS, **TRACK_CONVENTIONS, **COLLIDED_CONVENTIONS},
            "baselines": {"constant_velocity": "last ego motion of the history repeated over the horizon",
                          "expert": "the ground-truth plan itself (pipeline check: L2 0, no collision)"}}
     scenarios = accs["expert"].groups
     if len(scenarios) > 1:  # where each planner misses (the built-in world's scenarios; nuScenes is one)
         out["by_scenario"] = {g: {name: acc.compute(g) for name, acc in accs.items()} for g in scenarios}
+    if predictions:
+        out[PREDICTIONS] = predictions
     return out
 
 
@@ -546,6 +557,12 @@ def write_report(metrics: dict, out: Path) -> Path:
                         *[by[n].get(key) for n in rivals
                           for key in ("l2_3s", "collision_3s", "longitudinal_bias_3s", "lateral_bias_3s")]]
                        for g, by in metrics["by_scenario"].items()])
+        rep.heading("samples whose plan collides (ST-P3 grid, any step), by why", 3)
+        kinds = ["samples", "another_way", "ahead", "behind", "other"]
+        rep.table(["policy", *kinds], [[n, *[int(metrics["planning"][n].get(f"collided_{k}", 0)) for k in kinds]]
+                                       for n in rivals])
+        if predictions is not None:
+            rep.text(f"Every sample's plan beside the expert's, and why it collides: `{PREDICTIONS_FILE}`.")
         series = {n.replace("_", "-"): {f"{k}s": metrics["planning"][n].get(f"l2_{k}s") for k in (1, 2, 3)}
                   for n in names}
         rep.figure(horizon_figure(series, "L2 (m, averaged)", "L2 vs horizon"), "l2_vs_horizon")

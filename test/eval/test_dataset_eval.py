@@ -106,11 +106,19 @@ def test_planning_by_scenario(tmp_path):
     assert "by scenario" in report.read_text()
 
 
-def test_planning_with_an_untrained_model_over_two_workers(shards):
+def test_planning_with_an_untrained_model_over_two_workers(shards, tmp_path):
     cfg = EvalConfig(task="planning", data=str(shards), model="random-tiny", workers=2, limit=8)
     metrics = evaluate(cfg, progress=False)
     model = metrics["planning"]["model"]
     assert model["num_samples"] + model["num_skipped"] == 8
+    # one predictions.jsonl line per sample: the plan beside the expert's, and why it collides where it does
+    write_report(metrics, tmp_path / "report")
+    lines = [json.loads(x) for x in (tmp_path / "report" / "predictions.jsonl").read_text().splitlines()]
+    assert [p["index"] for p in lines] == list(range(8))
+    assert sum(p["scored"] for p in lines) == model["num_samples"]
+    assert sum(p["collision"] is not None for p in lines) == model["collided_samples"]
+    assert all(np.shape(p["plan"]) == np.shape(p["expert"]) == (STEPS, 3) for p in lines)
+    assert "predictions" not in json.loads((tmp_path / "report" / "metrics.json").read_text())
     assert np.isfinite(model["l2_avg"]) and model["l2_avg"] > 0
     # the workers' weight forms: a random-init model runs exact whatever this CPU's "auto" would pick
     assert (metrics["model"]["prefill_dtype"], metrics["model"]["decode_weights"]) == ("weights", "weights")

@@ -13,6 +13,7 @@ from doe_ros.eval.metrics.planning import (
     Agent,
     PlanningAccumulator,
     box_collisions,
+    collision_kind,
     l2_errors,
     track_errors,
 )
@@ -82,6 +83,33 @@ def test_plan_through_parked_box_collides_at_step_3_only():
     assert m["collision_omnidrive_avg"] == pytest.approx(2 / 3)
     assert (m["collision_doe1_1s"], m["collision_doe1_2s"]) == (0.0, 0.25)
     assert m["collision_doe1_3s"] == pytest.approx(1 / 6)
+
+
+def test_collisions_are_sorted_by_why():
+    expert = straight([6, 12, 18, 24, 30, 36])
+    # drives on into a box the expert stops short of: 6 m ahead of the expert where it first collides
+    stopper = straight([2, 4, 6, 8, 10, 12])
+    assert collision_kind(track_errors(expert[None], stopper[None])[0], box_collisions(expert, [parked(24.0)], STP3)) \
+        == "ahead"
+    # turns off to the left where the expert goes straight, into a box on the left
+    turn = np.stack([np.array([6, 12, 17, 21, 24, 26.0]), np.array([0, 0.5, 2, 4, 7, 10.0])], axis=-1)
+    assert collision_kind(track_errors(turn[None], expert[None])[0], box_collisions(turn, [parked(24.0, 7.0)], STP3)) \
+        == "another_way"
+    # crawls while a car comes up from behind at 8 m a step: caught at step 1, 8 m behind the expert
+    chaser = Agent(-10.0, 0.0, 0.0, 3.0, 2.0, np.column_stack([-10 + 8.0 * np.arange(1, 7), np.zeros(6), np.zeros(6)]))
+    slow = straight([2, 4, 6, 8, 10, 12])
+    hit = box_collisions(slow, [chaser], STP3)
+    assert hit[1] and not hit[0]
+    assert collision_kind(track_errors(slow[None], expert[None])[0], hit) == "behind"
+    assert collision_kind(track_errors(expert[None], expert[None])[0], np.zeros(6, bool)) is None
+
+    acc = PlanningAccumulator()
+    acc.add(np.stack([expert, turn, slow, expert]), np.stack([stopper, expert, expert, expert]), np.ones((4, 6), bool),
+            [[parked(24.0)], [parked(24.0, 7.0)], [chaser], []])
+    assert acc.last_kind() is None
+    m = acc.compute()
+    assert (m["collided_samples"], m["collided_ahead"], m["collided_another_way"], m["collided_behind"],
+            m["collided_other"]) == (3, 1, 1, 1, 0)
 
 
 def test_plan_beside_the_box_does_not_collide():

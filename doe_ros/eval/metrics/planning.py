@@ -26,6 +26,11 @@ Where the L2 comes from (no paper reports these; they say why a planner misses):
   expert's heading there (GT yaw; the ego x axis for 2-column plans), averaged over samples: longitudinal
   < 0 is behind the expert (too slow), lateral > 0 is left of it.
 - `longitudinal_abs_{k}s` / `lateral_abs_{k}s` — the same components' mean absolute value.
+- `collided_samples` and `collided_<kind>` — samples whose plan collides at some step (ST-P3 geometry, the
+  whole horizon, GT-collision steps masked), by `collision_kind`: `another_way` (the last waypoint more than
+  `APART_M` across the expert's heading: the lateral offset at which UniAD/VAD already give another driving
+  command), else `ahead` / `behind` (more than `AHEAD_M` along it at the first colliding step: drove on where
+  the expert waited or slowed, or fell behind it), else `other`.
 
 Invalid futures follow VAD (eval_conventions.md 1.6): "`fut_valid_flag` is True only if 6 next samples
 exist in the scene ... Invalid samples contribute nothing and are left out of the denominator
@@ -66,6 +71,14 @@ TRACK_CONVENTIONS = {
     "lateral_bias_{k}s": "signed error (m) at waypoint 2k-1 across the expert's heading (> 0: left of it)",
     "longitudinal_abs_{k}s": "mean |error| (m) at waypoint 2k-1 along the expert's heading",
     "lateral_abs_{k}s": "mean |error| (m) at waypoint 2k-1 across the expert's heading",
+}
+# ... and the samples that collide, by why (`collision_kind`; counts, not fractions)
+COLLIDED_CONVENTIONS = {
+    "collided_samples": "samples whose plan collides at some step of the horizon (ST-P3 grid/box, GT steps masked)",
+    "collided_another_way": "... whose last waypoint is more than 2 m across the expert's heading (another route)",
+    "collided_ahead": "... otherwise more than 1 m ahead of the expert at the first colliding step (did not wait)",
+    "collided_behind": "... otherwise more than 1 m behind the expert at the first colliding step",
+    "collided_other": "... the rest",
 }
 
 
@@ -264,6 +277,22 @@ def box_collisions(traj: np.ndarray, agents: Sequence[AgentLike], cfg: Collision
                     dtype=bool)
 
 
+APART_M = 2.0   # across the expert's heading at the last waypoint: UniAD/VAD's command threshold (eval_conventions 1.5)
+AHEAD_M = 1.0   # along it at the first colliding step
+COLLISION_KINDS = ("another_way", "ahead", "behind", "other")
+
+
+def collision_kind(track: np.ndarray, collided: np.ndarray) -> str | None:
+    """Why a plan collides, from its (T, 2) along/across errors (`track_errors` of one sample) and its (T,)
+    collision flags: one of COLLISION_KINDS, None when it never collides."""
+    if not collided.any():
+        return None
+    if abs(track[-1, 1]) > APART_M:
+        return "another_way"
+    along = track[int(np.argmax(collided)), 0]
+    return "ahead" if along > AHEAD_M else "behind" if along < -AHEAD_M else "other"
+
+
 def masked_collisions(pred: np.ndarray, gt: np.ndarray, agents: Sequence[AgentLike],
                       cfg: CollisionConfig) -> np.ndarray:
     """(T,) bool: pred collides at t and the GT plan does not (`m2 = logical_not(gt_box_coll)`, ST-P3/OmniDrive)."""
@@ -282,6 +311,7 @@ class PlanningAccumulator:
         self._coll_stp3: list[np.ndarray] = []
         self._coll_omni: list[np.ndarray] = []
         self._groups: list[str] = []  # of each kept sample
+        self._kinds: list[str | None] = []  # of each kept sample: `collision_kind`
         self._skipped: list[str] = []  # the group of each skipped sample
 
     @property
@@ -320,6 +350,7 @@ class PlanningAccumulator:
             self._errors.append(errors[i])
             self._track.append(track[i])
             self._coll_stp3.append(masked_collisions(pred[i], gt[i], agents[i], self.stp3))
+            self._kinds.append(collision_kind(track[i], self._coll_stp3[-1]))
             self._coll_omni.append(masked_collisions(pred[i], gt[i], agents[i], self.omnidrive))
             self._groups.append(str(groups[i]))
 
@@ -353,4 +384,12 @@ class PlanningAccumulator:
             for kind, values in (("bias", track[..., i]), ("abs", np.abs(track[..., i]))):
                 for k, value in horizon_table(values, "per_step").items():
                     out[f"{axis}_{kind}_{k}s"] = value  # TRACK_CONVENTIONS
+        kinds = [self._kinds[i] for i in keep]
+        out["collided_samples"] = float(sum(k is not None for k in kinds))
+        for kind in COLLISION_KINDS:
+            out[f"collided_{kind}"] = float(kinds.count(kind))
         return out
+
+    def last_kind(self) -> str | None:
+        """The collision kind of the sample added last (None: no collision, or it was skipped)."""
+        return self._kinds[-1] if self._kinds else None
