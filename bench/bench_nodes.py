@@ -137,8 +137,9 @@ def _camera_main(rate, frames, subscribers, ready, go, stop, published, plans) -
                 odom.pose.pose.position.x = float(5.0 * (stamp - 1000 * NS) / NS)
                 odom.pose.pose.orientation.w = 1.0
                 odom_pub.publish(odom)
-            image_pub.publish(rgb_to_image(frames[i % len(frames)], ns_to_time(stamp), "camera_front"))
-            sent[stamp] = time.monotonic()
+            image = rgb_to_image(frames[i % len(frames)], ns_to_time(stamp), "camera_front")
+            sent[stamp] = time.monotonic()  # before publishing: a plan can arrive before publish() returns
+            image_pub.publish(image)
             if len(sent) > SENT_KEPT:
                 del sent[next(iter(sent))]
             published.value += 1

@@ -45,5 +45,6 @@ def test_bench_camera_times_plans_from_the_image_stamp(ros, wait_for, monkeypatc
         camera.close()
     times = camera.plan_latencies(t0, t1)
     assert len(times) >= 10, times  # ~30 frames published, every one answered (best effort: most)
-    assert all(DELAY_S <= t < DELAY_S + 1.0 for t in times), times  # never less than the stand-in's delay
+    # never less than the stand-in's delay (timed from just before the publish); the bound above is sanity only
+    assert all(DELAY_S <= t < DELAY_S + 2.0 for t in times), times
     assert camera.plan_latencies(t1 + 10, t1 + 20) == []  # the window selects

@@ -28,9 +28,14 @@ def shipped() -> Path:
 
 @pytest.fixture(scope="module")
 def model(shipped):
+    """The shipped model in its stored (fp32) numerics in every pass. The fast CPU paths ("auto": bf16 or int8
+    prefills, int8 decoding) depend on what the CPU has, and a borderline token can flip between them (the
+    highway case below reads 4 lanes with int8 prefills on an AVX2-only CPU, 3 in fp32 and with bf16 prefills):
+    these checks are of the model, the same on every CPU; the fast paths are checked against the stored
+    numerics in test_transformer.py and measured in MODEL.md."""
     from doe_ros.model.world_model import DoeWorldModel
 
-    return DoeWorldModel.from_pretrained(shipped, device="cpu")
+    return DoeWorldModel.from_pretrained(shipped, device="cpu", prefill_dtype="weights", decode_weights="weights")
 
 
 def heldout_episode(scenario: str, seed: int, size: tuple[int, int], n: int = FRAMES) -> tuple[list[Frame], list]:
