@@ -375,6 +375,7 @@ def _score_planning(source: SampleSource, results: list[dict], cfg: EvalConfig) 
     from doe_ros.eval.metrics.planning import (  # no torch import for baselines
         COLLIDED_CONVENTIONS,
         CONVENTIONS,
+        SKIPPED,
         TRACK_CONVENTIONS,
         PlanningAccumulator,
     )
@@ -386,12 +387,11 @@ def _score_planning(source: SampleSource, results: list[dict], cfg: EvalConfig) 
         s = source[r["index"]]
         gt, valid, agents, group = s.future_plan[None], s.future_valid[None], [list(s.agents)], [s.scenario]
         plans = {"constant_velocity": r["cv"], "expert": s.future_plan, "model": r.get("model")}
-        for name, acc in accs.items():
-            acc.add(plans[name][None], gt, valid, agents, group)
+        outcome = {name: acc.add(plans[name][None], gt, valid, agents, group)[0] for name, acc in accs.items()}
         if "model" in accs:
-            scored = bool(np.all(s.future_valid))
+            scored = outcome["model"] != SKIPPED
             predictions.append({"index": int(r["index"]), "scenario": s.scenario, "scored": scored,
-                                "collision": accs["model"].last_kind() if scored else None,
+                                "collision": outcome["model"] if scored else None,
                                 "plan": np.round(plans["model"], 3).tolist(),
                                 "expert": np.round(s.future_plan, 3).tolist()})
     out = {"planning": {name: acc.compute() for name, acc in accs.items()},
@@ -517,6 +517,7 @@ def _score_video(source: SampleSource, results: list[dict], cfg: EvalConfig) -> 
 
 def write_report(metrics: dict, out: Path) -> Path:
     """metrics.json + report.md (+ PNGs) in `out`."""
+    from doe_ros.eval.metrics.planning import COLLISION_KINDS
     from doe_ros.eval.plots import bars_figure, horizon_figure
     from doe_ros.eval.report import MarkdownReport, write_json
 
@@ -558,7 +559,7 @@ def write_report(metrics: dict, out: Path) -> Path:
                           for key in ("l2_3s", "collision_3s", "longitudinal_bias_3s", "lateral_bias_3s")]]
                        for g, by in metrics["by_scenario"].items()])
         rep.heading("samples whose plan collides (ST-P3 grid, any step), by why", 3)
-        kinds = ["samples", "another_way", "ahead", "behind", "other"]
+        kinds = ["samples", *COLLISION_KINDS]
         rep.table(["policy", *kinds], [[n, *[int(metrics["planning"][n].get(f"collided_{k}", 0)) for k in kinds]]
                                        for n in rivals])
         if predictions is not None:

@@ -9,6 +9,7 @@ import pytest
 
 from doe_ros.eval.metrics.planning import (
     OMNIDRIVE,
+    SKIPPED,
     STP3,
     Agent,
     PlanningAccumulator,
@@ -104,9 +105,12 @@ def test_collisions_are_sorted_by_why():
     assert collision_kind(track_errors(expert[None], expert[None])[0], np.zeros(6, bool)) is None
 
     acc = PlanningAccumulator()
-    acc.add(np.stack([expert, turn, slow, expert]), np.stack([stopper, expert, expert, expert]), np.ones((4, 6), bool),
-            [[parked(24.0)], [parked(24.0, 7.0)], [chaser], []])
-    assert acc.last_kind() is None
+    valid = np.ones((5, 6), bool)
+    valid[4, -1] = False  # a fifth sample without a whole future: left out
+    outcomes = acc.add(np.stack([expert, turn, slow, expert, turn]), np.stack([stopper, expert, expert, expert, expert]),
+                       valid, [[parked(24.0)], [parked(24.0, 7.0)], [chaser], [], [parked(24.0, 7.0)]])
+    assert outcomes[3] is None
+    assert outcomes == ["ahead", "another_way", "behind", None, SKIPPED]
     m = acc.compute()
     assert (m["collided_samples"], m["collided_ahead"], m["collided_another_way"], m["collided_behind"],
             m["collided_other"]) == (3, 1, 1, 1, 0)

@@ -73,11 +73,17 @@ TRACK_CONVENTIONS = {
     "lateral_abs_{k}s": "mean |error| (m) at waypoint 2k-1 across the expert's heading",
 }
 # ... and the samples that collide, by why (`collision_kind`; counts, not fractions)
+APART_M = 2.0   # across the expert's heading at the last waypoint: UniAD/VAD's command threshold (eval_conventions 1.5)
+AHEAD_M = 1.0   # along it at the first colliding step
+COLLISION_KINDS = ("another_way", "ahead", "behind", "other")
+SKIPPED = "skipped"  # `PlanningAccumulator.add`'s outcome of a sample left out (invalid future)
 COLLIDED_CONVENTIONS = {
     "collided_samples": "samples whose plan collides at some step of the horizon (ST-P3 grid/box, GT steps masked)",
-    "collided_another_way": "... whose last waypoint is more than 2 m across the expert's heading (another route)",
-    "collided_ahead": "... otherwise more than 1 m ahead of the expert at the first colliding step (did not wait)",
-    "collided_behind": "... otherwise more than 1 m behind the expert at the first colliding step",
+    "collided_another_way": f"... whose last waypoint is more than {APART_M:g} m across the expert's heading "
+                            "(another route)",
+    "collided_ahead": f"... otherwise more than {AHEAD_M:g} m ahead of the expert at the first colliding step "
+                      "(did not wait)",
+    "collided_behind": f"... otherwise more than {AHEAD_M:g} m behind the expert at the first colliding step",
     "collided_other": "... the rest",
 }
 
@@ -277,11 +283,6 @@ def box_collisions(traj: np.ndarray, agents: Sequence[AgentLike], cfg: Collision
                     dtype=bool)
 
 
-APART_M = 2.0   # across the expert's heading at the last waypoint: UniAD/VAD's command threshold (eval_conventions 1.5)
-AHEAD_M = 1.0   # along it at the first colliding step
-COLLISION_KINDS = ("another_way", "ahead", "behind", "other")
-
-
 def collision_kind(track: np.ndarray, collided: np.ndarray) -> str | None:
     """Why a plan collides, from its (T, 2) along/across errors (`track_errors` of one sample) and its (T,)
     collision flags: one of COLLISION_KINDS, None when it never collides."""
@@ -325,9 +326,11 @@ class PlanningAccumulator:
         return sorted(set(self._groups) | set(self._skipped))
 
     def add(self, pred: np.ndarray, gt: np.ndarray, valid: np.ndarray,
-            agents: Sequence[Sequence[AgentLike]] | None = None, groups: Sequence[str] | None = None) -> None:
+            agents: Sequence[Sequence[AgentLike]] | None = None, groups: Sequence[str] | None = None
+            ) -> list[str | None]:
         """Add N samples: plans (N, T, 2|3), gt validity (N, T) bool, per sample its agents (or None) and its
-        group name (or "")."""
+        group name (or ""). Returns what became of each: SKIPPED (left out), else its `collision_kind` (None:
+        no collision)."""
         pred, gt = np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
         valid = np.asarray(valid, dtype=bool)
         errors, track = l2_errors(pred, gt), track_errors(pred, gt)
@@ -340,10 +343,12 @@ class PlanningAccumulator:
         if len(agents) != len(pred) or len(groups) != len(pred):
             raise ValueError(f"agents and groups must hold one entry per sample ({len(pred)}), "
                              f"got {len(agents)} and {len(groups)}")
+        outcomes: list[str | None] = []
         for i in range(len(pred)):
             # VAD rule: a sample without all T valid future steps is left out of sums and count.
             if not valid[i].all():
                 self._skipped.append(str(groups[i]))
+                outcomes.append(SKIPPED)
                 continue
             if not np.all(np.isfinite(pred[i, :, :2])):
                 raise ValueError(f"predicted plan of sample {i} has non-finite waypoints")
@@ -353,6 +358,8 @@ class PlanningAccumulator:
             self._kinds.append(collision_kind(track[i], self._coll_stp3[-1]))
             self._coll_omni.append(masked_collisions(pred[i], gt[i], agents[i], self.omnidrive))
             self._groups.append(str(groups[i]))
+            outcomes.append(self._kinds[-1])
+        return outcomes
 
     def compute(self, group: str | None = None) -> dict[str, float]:
         """All metrics as floats (see the module docstring for each key's convention) over every sample, or
@@ -389,7 +396,3 @@ class PlanningAccumulator:
         for kind in COLLISION_KINDS:
             out[f"collided_{kind}"] = float(kinds.count(kind))
         return out
-
-    def last_kind(self) -> str | None:
-        """The collision kind of the sample added last (None: no collision, or it was skipped)."""
-        return self._kinds[-1] if self._kinds else None
