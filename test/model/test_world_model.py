@@ -592,6 +592,7 @@ def test_imagine_sliding_draws_every_frame_after_the_newest_frames_afresh():
     assert torch.equal(image_block_codes(block, sliding.layout, TINY.size_token_unit), mine[2])
     assert sliding.stream.stamps == [f.stamp_ns for f in frames]  # the live context as it was
 
+
 def test_answer_frames_answers_on_the_newest_frames_afresh():
     """sampling.answer_frames 1 on a 4-frame context answers as a model given only the newest frame and the
     same description does (BOS, the first-image prompt, positions from 0: the QA tasks' training layout); the
