@@ -320,13 +320,20 @@ class SequenceBuilder:
                 raise ValueError(f"frame {i}: plan turn needs a plan or the next frame's ego_motion")
             self.add_plan(seq, first_wp, future, turns.label_plan, i)
 
-    def _history(self, frames: Sequence[SeqFrame], label: bool) -> TokenSequence:
-        """BOS + frames[:-1] as context: image + plan block with the executed first waypoint."""
+    def _history(self, frames: Sequence[SeqFrame], label: bool, lateral: bool = True) -> TokenSequence:
+        """BOS + frames[:-1] as context: image + plan block with the executed first waypoint.
+
+        `lateral=False` is past-motion dropout (ChauffeurNet, Bansal et al. 2018): every context waypoint
+        keeps its forward motion but loses its sideways motion and yaw, and gets no label (it is not what
+        the car did), so the example's plan must be read from the frames rather than copied from the past.
+        """
         seq = TokenSequence()
         self.add_bos(seq)
         for i in range(len(frames) - 1):
             wp = self.executed_first(frames, i)
-            self.add_frame(seq, frames[i], i, Turns(plan=wp is not None, label_plan=label), wp)
+            if wp is not None and not lateral:
+                wp = np.array([wp[0], 0.0, 0.0])
+            self.add_frame(seq, frames[i], i, Turns(plan=wp is not None, label_plan=label and lateral), wp)
         return seq
 
     @staticmethod
@@ -352,13 +359,17 @@ class SequenceBuilder:
 
     counterfactual_qa = qa  # same format: the trajectory is written into the question text
 
-    def plan(self, frames: Sequence[SeqFrame], label_history: bool = False) -> TokenSequence:
-        """Planning (d -> a): history, last frame's description and action in words, then the plan."""
+    def plan(self, frames: Sequence[SeqFrame], label_history: bool = False,
+             lateral_history: bool = True) -> TokenSequence:
+        """Planning (d -> a): history, last frame's description and action in words, then the plan.
+
+        `lateral_history=False`: the context's past motions lose their lateral part (see `_history`).
+        """
         self._check(frames)
         last = frames[-1]
         if last.plan is None:
             raise ValueError("plan task: the last frame needs a (p, 3) plan")
-        seq = self._history(frames, label_history)
+        seq = self._history(frames, label_history, lateral_history)
         self.add_frame(seq, last, len(frames) - 1, Turns(description=True, action=True, plan=True))
         return seq
 

@@ -80,7 +80,14 @@ class DataConfig:
     frames: TaskFrames = field(default_factory=TaskFrames)
     max_qa: int = 3               # QA pairs per QA example (drawn from the frame's pairs)
     label_history: bool = False   # also put loss on context frames' plan blocks
+    # past-motion dropout: the share of planning examples whose context motions lose their lateral part
+    # (forward kept, sideways and yaw 0, unlabelled), against copying the past motion (MODEL.md "Steering")
+    motion_dropout: float = 0.0
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.motion_dropout <= 1.0:
+            raise ValueError(f"data: motion_dropout must lie in [0, 1], got {self.motion_dropout}")
 
     def to_dict(self) -> dict:
         """Nested plain dict."""
@@ -255,10 +262,13 @@ class TokenizedDataset:
             pick = sorted(rng.choice(len(pairs), self.cfg.max_qa, replace=False))
             pairs = tuple(pairs[k] for k in pick)
         minimum = 2 if task == "imagine" else 1
+        # its own stream, so that turning dropout on leaves every other draw of the example as it was
+        lateral = not (task == "plan" and self.cfg.motion_dropout > 0
+                       and np.random.default_rng([self.cfg.seed, epoch, index, 2]).random() < self.cfg.motion_dropout)
         while True:  # too long: drop the oldest frames first, then QA pairs, then cut the tail
             frames = [self._frame(i) for i in window[len(window) - n:]]
             frames[-1].qa = list(pairs)
-            seq = self._build(task, frames)
+            seq = self._build(task, frames, lateral)
             if len(seq) <= self.max_len:
                 return task, seq
             if n > minimum:
@@ -269,14 +279,14 @@ class TokenizedDataset:
                 self.truncated += 1
                 return task, _truncate(seq, self.max_len)
 
-    def _build(self, task: str, frames: list[SeqFrame]) -> TokenSequence:
+    def _build(self, task: str, frames: list[SeqFrame], lateral: bool = True) -> TokenSequence:
         b, lh = self.builder, self.cfg.label_history
         if task == "describe":
             return b.describe(frames, label_history=lh)
         if task in ("qa", "counterfactual"):
             return b.qa(frames, label_history=lh)
         if task == "plan":
-            return b.plan(frames, label_history=lh)
+            return b.plan(frames, label_history=lh, lateral_history=lateral)
         return b.imagine(frames, label_history=lh)
 
     def batch(self, indices, epoch: int) -> tuple[list[str], torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -124,6 +124,28 @@ def test_plan_block_masks_and_targets(builder):
         assert seq.ids[hs.start + 5:hs.end - 1] == ids[5:-1]
 
 
+def test_past_motion_dropout_keeps_forward_motion_only(builder):
+    frames = _frames(builder, n=4)
+    full = builder.plan(frames, label_history=True)
+    drop = builder.plan(frames, label_history=True, lateral_history=False)
+    act = builder.action
+    assert len(drop) == len(full)
+    plans_full, plans_drop = _spans(full, "plan"), _spans(drop, "plan")
+    for hs, nxt in zip(plans_drop[:-1], frames[1:]):
+        # the context waypoint keeps the executed forward motion, its sideways motion and yaw are gone,
+        # and it is no target (the car did not drive it)
+        assert drop.ids[hs.start:hs.start + 5] == act.encode_waypoint(np.array([nxt.ego_motion[0], 0.0, 0.0]))
+        assert drop.ids[hs.start:hs.start + 5] != full.ids[hs.start:hs.start + 5]
+        assert all(v == IGNORE for v in drop.labels[hs.start:hs.end])
+    assert any(v != IGNORE for hs in plans_full[:-1] for v in full.labels[hs.start:hs.end])
+    # everything else, the plan to learn included, is as without dropout
+    last = plans_full[-1]
+    assert drop.ids[last.start:] == full.ids[last.start:] and drop.labels[last.start:] == full.labels[last.start:]
+    for a, b in zip(full.spans, drop.spans):
+        if a.kind != "plan":
+            assert full.ids[a.start:a.end] == drop.ids[b.start:b.end]
+
+
 def test_cumulative_encoding_and_unknown_waypoints():
     b = _builder("cumulative")
     frames = _frames(b)

@@ -49,6 +49,31 @@ def test_one_window_per_frame_inside_its_episode(parts):
     assert [len(w) for w in data.windows[:6]] == [1, 2, 3, 4, 5, 5]
 
 
+def test_motion_dropout_touches_a_share_of_the_planning_examples_only(parts):
+    ds, _, codes, builder = parts
+    plain = TokenizedDataset(ds, codes, builder, DataConfig(label_history=True), max_len=2048)
+    cfg = DataConfig(label_history=True, motion_dropout=0.5)
+    data = TokenizedDataset(ds, codes, builder, cfg, max_len=2048)
+    for i in range(len(data)):
+        (t0, a), (t1, b) = plain.example(i), data.example(i)
+        assert t0 == t1  # the task draw is unchanged, and so is every other task's example
+        if t0 != "plan":
+            assert a.ids == b.ids and a.labels == b.labels
+    dropped = planned = 0
+    for i in (i for i in range(len(data)) if "plan" in data.available(data.windows[i])):
+        (_, a), (_, b) = plain.example(i, task="plan"), data.example(i, task="plan")
+        planned += 1
+        want = builder.plan([data._frame(j) for j in data.windows[i]], label_history=True, lateral_history=False)
+        if b.labels != a.labels:  # dropped: the context's plan blocks lose their labels
+            dropped += 1
+            assert b.ids == want.ids and b.labels == want.labels
+        else:
+            assert b.ids == a.ids
+    assert planned >= 8 and 0.2 < dropped / planned < 0.8
+    with pytest.raises(ValueError, match="motion_dropout"):
+        DataConfig(motion_dropout=1.5)
+
+
 def test_task_draws_are_seeded_and_follow_the_mix(parts):
     ds, _, codes, builder = parts
     a = TokenizedDataset(ds, codes, builder, DataConfig(seed=3), max_len=512)
