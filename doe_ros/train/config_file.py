@@ -21,6 +21,12 @@ def read_json(path: str | Path, what: str) -> Any:
 
 
 def load_config(cls, path: str | Path | None, what: str, overrides: dict[str, Any]):
-    """`cls()`, or `cls.from_dict` of the JSON file `path` if given, with the non-None `overrides` applied."""
-    base = cls() if path is None else cls.from_dict(read_json(path, what))
-    return replace(base, **{k: v for k, v in overrides.items() if v is not None})
+    """`cls()`, or `cls.from_dict` of the JSON file `path` if given, with the non-None `overrides` applied.
+
+    A value the config's own checks reject (their ValueError) is a UserError naming `what` and the file.
+    """
+    try:
+        base = cls() if path is None else cls.from_dict(read_json(path, what))
+        return replace(base, **{k: v for k, v in overrides.items() if v is not None})
+    except ValueError as e:
+        raise UserError(f"{what}{'' if path is None else f' {path}'}: {e}") from None

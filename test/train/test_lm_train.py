@@ -113,6 +113,9 @@ def test_unknown_keys_bad_batches_and_empty_data_are_clear_errors(shards, vq_dir
     (tmp_path / "lm.json").write_text(json.dumps({"model": "tiny", "globalbatch": 4}))
     with pytest.raises(UserError, match="globalbatch"):
         load_lm_config(tmp_path / "lm.json")
+    (tmp_path / "bad.json").write_text(json.dumps({"data": {"motion_dropout": 2}}))
+    with pytest.raises(UserError, match=r"bad\.json: data: motion_dropout must lie in \[0, 1\]"):
+        load_lm_config(tmp_path / "bad.json")  # a value out of range is one clear error too, not a traceback
     with pytest.raises(UserError, match="multiple of micro_batch"):
         Trainer(_cfg(global_batch=3, micro_batch=2), shards["train"], tmp_path / "e", vq=vq_dir, env=DistEnv())
     with pytest.raises(UserError, match="needs --vq"):
