@@ -320,12 +320,16 @@ class SequenceBuilder:
                 raise ValueError(f"frame {i}: plan turn needs a plan or the next frame's ego_motion")
             self.add_plan(seq, first_wp, future, turns.label_plan, i)
 
-    def _history(self, frames: Sequence[SeqFrame], label: bool, lateral: bool = True) -> TokenSequence:
+    def _history(self, frames: Sequence[SeqFrame], label: bool, lateral: bool = True,
+                 actions: bool = False) -> TokenSequence:
         """BOS + frames[:-1] as context: image + plan block with the executed first waypoint.
 
         `lateral=False` is past-motion dropout (ChauffeurNet, Bansal et al. 2018): every context waypoint
         keeps its forward motion but loses its sideways motion and yaw, and gets no label (it is not what
         the car did), so the example's plan must be read from the frames rather than copied from the past.
+        `actions=True` puts each context frame's action in words (given, unlabelled) before its labelled
+        plan block, so that every plan the example teaches follows its action in words, as a reasoned plan
+        (o -> d -> a) does at inference.
         """
         seq = TokenSequence()
         self.add_bos(seq)
@@ -333,7 +337,10 @@ class SequenceBuilder:
             wp = self.executed_first(frames, i)
             if wp is not None and not lateral:
                 wp = np.array([wp[0], 0.0, 0.0])
-            self.add_frame(seq, frames[i], i, Turns(plan=wp is not None, label_plan=label and lateral), wp)
+            labelled = label and lateral
+            turns = Turns(action=actions and labelled and wp is not None, plan=wp is not None,
+                          label_text=False, label_plan=labelled)
+            self.add_frame(seq, frames[i], i, turns, wp)
         return seq
 
     @staticmethod
@@ -343,24 +350,28 @@ class SequenceBuilder:
 
     # -- training sequences ---------------------------------------------------------------------------
 
-    def describe(self, frames: Sequence[SeqFrame], label_history: bool = False) -> TokenSequence:
-        """Perception (o -> d): history context, last frame's image, description labelled."""
+    def describe(self, frames: Sequence[SeqFrame], label_history: bool = False,
+                 context_actions: bool = False) -> TokenSequence:
+        """Perception (o -> d): history context, last frame's image, description labelled.
+
+        `context_actions`, in every task's builder: the context frames' actions in words (`_history`)."""
         self._check(frames)
-        seq = self._history(frames, label_history)
+        seq = self._history(frames, label_history, actions=context_actions)
         self.add_frame(seq, frames[-1], len(frames) - 1, Turns(description=True))
         return seq
 
-    def qa(self, frames: Sequence[SeqFrame], label_history: bool = False) -> TokenSequence:
+    def qa(self, frames: Sequence[SeqFrame], label_history: bool = False,
+           context_actions: bool = False) -> TokenSequence:
         """Visual QA: like `describe`, then the last frame's QA turns, all answers labelled."""
         self._check(frames)
-        seq = self._history(frames, label_history)
+        seq = self._history(frames, label_history, actions=context_actions)
         self.add_frame(seq, frames[-1], len(frames) - 1, Turns(description=True, qa=True))
         return seq
 
     counterfactual_qa = qa  # same format: the trajectory is written into the question text
 
     def plan(self, frames: Sequence[SeqFrame], label_history: bool = False,
-             lateral_history: bool = True) -> TokenSequence:
+             lateral_history: bool = True, context_actions: bool = False) -> TokenSequence:
         """Planning (d -> a): history, last frame's description and action in words, then the plan.
 
         `lateral_history=False`: the context's past motions lose their lateral part (see `_history`).
@@ -369,17 +380,18 @@ class SequenceBuilder:
         last = frames[-1]
         if last.plan is None:
             raise ValueError("plan task: the last frame needs a (p, 3) plan")
-        seq = self._history(frames, label_history, lateral_history)
+        seq = self._history(frames, label_history, lateral_history, context_actions)
         self.add_frame(seq, last, len(frames) - 1, Turns(description=True, action=True, plan=True))
         return seq
 
-    def imagine(self, frames: Sequence[SeqFrame], label_history: bool = False) -> TokenSequence:
+    def imagine(self, frames: Sequence[SeqFrame], label_history: bool = False,
+                context_actions: bool = False) -> TokenSequence:
         """Prediction (a -> o): frames[:-1] with their executed waypoints, then frames[-1]'s image labelled."""
         if len(frames) < 2:
             raise ValueError("imagine task: needs at least two frames (context + the frame to draw)")
         if frames[-1].ego_motion is None:
             raise ValueError("imagine task: the last frame needs the ego_motion that led to it")
-        seq = self._history(frames, label_history)
+        seq = self._history(frames, label_history, actions=context_actions)
         n = len(frames) - 1
         self.add_frame(seq, frames[-1], n, Turns(label_image=True))
         return seq

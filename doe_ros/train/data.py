@@ -83,11 +83,15 @@ class DataConfig:
     # past-motion dropout: the share of planning examples whose context motions lose their lateral part
     # (forward kept, sideways and yaw 0, unlabelled), against copying the past motion (MODEL.md "Steering")
     motion_dropout: float = 0.0
+    # the share of examples whose context frames' labelled plan blocks follow their action in words
+    # (the narrator's, given, unlabelled), as the last frame's plan of a planning example does (MODEL.md "Steering")
+    context_actions: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.motion_dropout <= 1.0:
-            raise ValueError(f"data: motion_dropout must lie in [0, 1], got {self.motion_dropout}")
+        for name in ("motion_dropout", "context_actions"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"data: {name} must lie in [0, 1], got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
         """Nested plain dict."""
@@ -265,10 +269,12 @@ class TokenizedDataset:
         # its own stream, so that turning dropout on leaves every other draw of the example as it was
         lateral = not (task == "plan" and self.cfg.motion_dropout > 0
                        and np.random.default_rng([self.cfg.seed, epoch, index, 2]).random() < self.cfg.motion_dropout)
+        actions = (self.cfg.context_actions > 0
+                   and np.random.default_rng([self.cfg.seed, epoch, index, 3]).random() < self.cfg.context_actions)
         while True:  # too long: drop the oldest frames first, then QA pairs, then cut the tail
             frames = [self._frame(i) for i in window[len(window) - n:]]
             frames[-1].qa = list(pairs)
-            seq = self._build(task, frames, lateral)
+            seq = self._build(task, frames, lateral, actions)
             if len(seq) <= self.max_len:
                 return task, seq
             if n > minimum:
@@ -279,15 +285,16 @@ class TokenizedDataset:
                 self.truncated += 1
                 return task, _truncate(seq, self.max_len)
 
-    def _build(self, task: str, frames: list[SeqFrame], lateral: bool = True) -> TokenSequence:
-        b, lh = self.builder, self.cfg.label_history
+    def _build(self, task: str, frames: list[SeqFrame], lateral: bool = True, actions: bool = False
+               ) -> TokenSequence:
+        b, kw = self.builder, {"label_history": self.cfg.label_history, "context_actions": actions}
         if task == "describe":
-            return b.describe(frames, label_history=lh)
+            return b.describe(frames, **kw)
         if task in ("qa", "counterfactual"):
-            return b.qa(frames, label_history=lh)
+            return b.qa(frames, **kw)
         if task == "plan":
-            return b.plan(frames, label_history=lh, lateral_history=lateral)
-        return b.imagine(frames, label_history=lh)
+            return b.plan(frames, lateral_history=lateral, **kw)
+        return b.imagine(frames, **kw)
 
     def batch(self, indices, epoch: int) -> tuple[list[str], torch.Tensor, torch.Tensor, torch.Tensor]:
         """(tasks, ids, labels, weights) of a micro-batch, right-padded."""

@@ -146,6 +146,35 @@ def test_past_motion_dropout_keeps_forward_motion_only(builder):
             assert full.ids[a.start:a.end] == drop.ids[b.start:b.end]
 
 
+def test_context_actions_put_given_words_before_every_labelled_plan_block(builder):
+    frames = _frames(builder, n=4)
+    frames[1].action_text = "Turn right."
+    full = builder.plan(frames, label_history=True)
+    words = builder.plan(frames, label_history=True, context_actions=True)
+    # each context frame: image, then the action prompt and its words, then the plan block
+    kinds = [(s.frame, s.kind) for s in words.spans if s.kind != "bos"]
+    for i in range(3):
+        assert kinds[6 * i:6 * i + 6] == [(i, "prompt"), (i, "image"), (i, "prompt"), (i, "action"),
+                                          (i, "prompt"), (i, "plan")]
+    said = [words.ids[s.start:s.end - 1] for s in _spans(words, "action")]
+    assert said[:3] == [builder.encode_text(f.action_text) for f in frames[:3]]
+    for s in _spans(words, "action")[:3]:  # given, not taught: no label on the context's words
+        assert all(v == IGNORE for v in words.labels[s.start:s.end])
+    # every plan block keeps its ids and labels; nothing but the words is new
+    for a, b in zip(_spans(full, "plan"), _spans(words, "plan")):
+        assert full.ids[a.start:a.end] == words.ids[b.start:b.end]
+        assert full.labels[a.start:a.end] == words.labels[b.start:b.end]
+    spans = words.spans
+    added = {j for j, s in enumerate(spans) if s.kind == "action" and s.frame < 3}
+    added |= {j - 1 for j in added}  # and the action prompt before each
+    assert [words.ids[s.start:s.end] for j, s in enumerate(spans) if j not in added] == \
+        [full.ids[s.start:s.end] for s in full.spans]
+    # an unlabelled context (inference prompts) and a dropped past motion get no words
+    assert builder.plan(frames, context_actions=True).ids == builder.plan(frames).ids
+    dropped = builder.plan(frames, label_history=True, lateral_history=False, context_actions=True)
+    assert dropped.ids == builder.plan(frames, label_history=True, lateral_history=False).ids
+
+
 def test_cumulative_encoding_and_unknown_waypoints():
     b = _builder("cumulative")
     frames = _frames(b)

@@ -74,6 +74,29 @@ def test_motion_dropout_touches_a_share_of_the_planning_examples_only(parts):
         DataConfig(motion_dropout=1.5)
 
 
+def test_context_actions_add_words_to_a_share_of_the_examples(parts):
+    ds, _, codes, builder = parts
+    plain = TokenizedDataset(ds, codes, builder, DataConfig(label_history=True), max_len=2048)
+    data = TokenizedDataset(ds, codes, builder, DataConfig(label_history=True, context_actions=0.5), max_len=2048)
+    worded = with_context = 0
+    for i in range(len(data)):
+        (t0, a), (t1, b) = plain.example(i), data.example(i)
+        assert t0 == t1  # the task draw is unchanged, and so is every label (the words are given)
+        assert [v for v in b.labels if v != IGNORE] == [v for v in a.labels if v != IGNORE]
+        last = max(s.frame for s in a.spans)
+        if last > 0:
+            with_context += 1
+            words = [s for s in b.spans if s.kind == "action" and s.frame < last]
+            assert len(words) in (0, last)  # all the context frames' words, or none
+            worded += bool(words)
+            assert (len(b) > len(a)) == bool(words) and (b.ids == a.ids) != bool(words)
+        else:
+            assert b.ids == a.ids  # no context: nothing for the words to precede
+    assert with_context >= 6 and 0 < worded < with_context
+    with pytest.raises(ValueError, match="context_actions"):
+        DataConfig(context_actions=-0.1)
+
+
 def test_task_draws_are_seeded_and_follow_the_mix(parts):
     ds, _, codes, builder = parts
     a = TokenizedDataset(ds, codes, builder, DataConfig(seed=3), max_len=512)
