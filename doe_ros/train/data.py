@@ -266,11 +266,8 @@ class TokenizedDataset:
             pick = sorted(rng.choice(len(pairs), self.cfg.max_qa, replace=False))
             pairs = tuple(pairs[k] for k in pick)
         minimum = 2 if task == "imagine" else 1
-        # its own stream, so that turning dropout on leaves every other draw of the example as it was
-        lateral = not (task == "plan" and self.cfg.motion_dropout > 0
-                       and np.random.default_rng([self.cfg.seed, epoch, index, 2]).random() < self.cfg.motion_dropout)
-        actions = (self.cfg.context_actions > 0
-                   and np.random.default_rng([self.cfg.seed, epoch, index, 3]).random() < self.cfg.context_actions)
+        lateral = not (task == "plan" and self._chance(self.cfg.motion_dropout, epoch, index, 2))
+        actions = self._chance(self.cfg.context_actions, epoch, index, 3)
         while True:  # too long: drop the oldest frames first, then QA pairs, then cut the tail
             frames = [self._frame(i) for i in window[len(window) - n:]]
             frames[-1].qa = list(pairs)
@@ -284,6 +281,11 @@ class TokenizedDataset:
             else:
                 self.truncated += 1
                 return task, _truncate(seq, self.max_len)
+
+    def _chance(self, share: float, epoch: int, index: int, stream: int) -> bool:
+        """True for `share` of the examples: a draw from the example's own `stream`, so that turning one
+        option on leaves every other draw of the example as it was (no draw at all when `share` is 0)."""
+        return share > 0 and np.random.default_rng([self.cfg.seed, epoch, index, stream]).random() < share
 
     def _build(self, task: str, frames: list[SeqFrame], lateral: bool = True, actions: bool = False
                ) -> TokenSequence:
