@@ -27,7 +27,8 @@
     # answer.frames (perception: the newest frames an answer sees),
     # action.temperature / action.top_k (the action in words of a reasoned plan: planner, predictor),
     # image.temperature / image.top_k / image.cfg_scale / image.frames (predictor: the newest frames imagination
-    # sees) / image.sliding (every imagined frame, not only the first, after the newest image.frames frames),
+    # sees) / image.sliding (every imagined frame, not only the first, after the newest image.frames frames) /
+    # image.keep_bias (predictor: persistence prior on the newest frame's code at each cell, 0 = off),
     # plan.top_p (planner: the nucleus mass of each plan value's mean) / plan.draft (planner: waypoint 1 guessed
     # from the last plan, the same plan).
 

@@ -79,6 +79,9 @@ class SamplingConfig:
     # ... and so does every later imagined frame: the newest `imagine_frames` frames, real or imagined, afresh
     # (off: the later frames follow the first in its context, which grows by one frame a step)
     imagine_sliding: bool = False
+    # persistence prior of imagined frames: each cell's score of the code the newest frame (real, then each
+    # imagined one) holds there is raised by this much, after guidance (decode.ImageGrammar); 0: off
+    image_keep_bias: float = 0.0
     # answers see only the newest `answer_frames` frames (then the frame's description and the question),
     # encoded afresh from BOS as the QA tasks' training examples hold them (0: the whole live context)
     answer_frames: int = 0
@@ -87,6 +90,8 @@ class SamplingConfig:
         for name in ("imagine_frames", "answer_frames"):
             if getattr(self, name) < 0:
                 raise ValueError(f"sampling.{name} must be >= 0 (0: every history frame), got {getattr(self, name)}")
+        if not self.image_keep_bias >= 0:
+            raise ValueError(f"sampling.image_keep_bias must be >= 0 (0: off), got {self.image_keep_bias}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain dict for config.json."""
@@ -208,9 +213,12 @@ class DoeConfig:
             # of 338 answers one of the narrator's sentences (2 frames: 0.34 / 0.34)
             # every later imagined frame after the newest 2 frames too (imagine_sliding); chosen on val-v1: +1.5 s
             # PSNR 21.44 vs 21.02 dB (copy-last 21.62), SSIM 0.790 vs 0.770; +0.5 s the same frames
+            # a persistence prior of 2.0 on each cell's code in the newest frame (image_keep_bias), chosen on
+            # val-v1 as the bias whose frames change as much as the real ones at +1.5 s: +0.5 s PSNR 21.94 vs
+            # 21.37 dB, +1.5 s 21.50 vs 21.19 dB (MODEL.md "Persistence prior")
             sampling=SamplingConfig(image_top_k=64, cfg_scale=2.0, plan_value_mean=True, plan_top_p=0.3,
                                     answer_temperature=0.0, action_temperature=0.0, imagine_frames=2,
-                                    imagine_sliding=True, answer_frames=1),
+                                    imagine_sliding=True, answer_frames=1, image_keep_bias=2.0),
         )
 
     @classmethod

@@ -152,14 +152,20 @@ class ImageGrammar(Grammar):
     """`BOI, size(h), size(w), rows, EOI, SEP`; size tokens are forced when h/w are given, else sampled.
 
     `unit` is latent rows/columns per size-token step (Lumina's size tokens count 2x2-latent grids).
+    `keep` ((h, w) image code ids, e.g. the previous frame's) with `keep_bias` > 0 is a persistence prior:
+    the score of the id `keep` holds at the cell being drawn is raised by `keep_bias` (`keep_scores`).
     """
 
     def __init__(self, masks: VocabMasks, h: int | None = None, w: int | None = None, unit: int = 1,
-                 end_turn: bool = True):
+                 end_turn: bool = True, keep: torch.Tensor | None = None, keep_bias: float = 0.0):
         self.masks = masks
         self.lay = masks.layout
         self.h, self.w, self.unit = h, w, unit
         self.end_turn = end_turn
+        if keep is not None and keep_bias and (h, w) != tuple(keep.shape):
+            raise ValueError(f"keep: expected the {h}x{w} grid of the image, got shape {tuple(keep.shape)}")
+        self.keep = keep.tolist() if keep is not None and keep_bias else None
+        self.keep_bias = float(keep_bias)
         self.stage = 0  # 0 BOI, 1 size h, 2 size w, 3 body, 4 SEP, 5 done
         self.row = self.col = 0
         self.emitted: list[int] = []
@@ -216,6 +222,15 @@ class ImageGrammar(Grammar):
         else:
             self.stage = 5
         self.done = self.stage == 5
+
+    def keep_scores(self, scores: torch.Tensor, window: range) -> torch.Tensor:
+        """`scores` (of the ids in `window`) with the persistence prior added at the current cell (a copy; the
+        scores themselves when there is no prior or the next token is not an image code)."""
+        if self.keep is None or not self.guided:
+            return scores
+        scores = scores.float().clone()
+        scores[self.keep[self.row][self.col] - window.start] += self.keep_bias
+        return scores
 
     @property
     def since_boi(self) -> list[int]:
@@ -394,6 +409,8 @@ def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor | N
             scores = logits
             if ulogits is not None and grammar.guided:
                 scores = guided_scores(logits.float(), ulogits.float(), cfg_scale)
+            if isinstance(grammar, ImageGrammar):
+                scores = grammar.keep_scores(scores, window)
             if trace is not None:
                 trace.kinds.append(type(grammar).__name__)
                 trace.scores.append(scores.detach().float().cpu().clone())
@@ -505,10 +522,11 @@ def generate_text_drafted(model, cache, logits, masks: VocabMasks, spec: SampleS
 
 def generate_image(model, cache, logits, masks: VocabMasks, h: int, w: int, unit: int, spec: SampleSpec,
                    cfg_scale: float = 1.0, generator: torch.Generator | None = None,
-                   trace: Trace | None = None, prefix: Sequence[int] = ()) -> tuple[list[int], torch.Tensor]:
-    """An image block `BOI .. EOI SEP` of h x w latent codes (fed into the cache, after `prefix` if given);
-    returns (ids, next logits)."""
-    grammar = ImageGrammar(masks, h, w, unit)
+                   trace: Trace | None = None, prefix: Sequence[int] = (), keep: torch.Tensor | None = None,
+                   keep_bias: float = 0.0) -> tuple[list[int], torch.Tensor]:
+    """An image block `BOI .. EOI SEP` of h x w latent codes (fed into the cache, after `prefix` if given),
+    with the persistence prior `keep` / `keep_bias` of `ImageGrammar`; returns (ids, next logits)."""
+    grammar = ImageGrammar(masks, h, w, unit, keep=keep, keep_bias=keep_bias)
     return generate(model, cache, logits, grammar, spec, generator, cfg_scale, trace=trace, prefix=prefix)
 
 

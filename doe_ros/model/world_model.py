@@ -402,6 +402,7 @@ class DoeWorldModel:
             frame_tokens = self._frame_tokens()
             # a fresh context holds one imagined frame when sliding (each next one gets its own), else all
             cache, fresh = self._imagine_context((1 if spans is not None else len(actions)) * frame_tokens)
+            keep = entry.codes  # the persistence prior's codes: the newest frame, real, then each imagined one
         t0 = time.perf_counter()
         if fresh:
             feed(self.transformer, cache, fresh)
@@ -421,11 +422,11 @@ class DoeWorldModel:
             block, _ = generate_image(self.transformer, cache, None, self.masks, h_w[0], h_w[1],
                                       config.size_token_unit,
                                       SampleSpec(s.image_temperature, s.image_top_k), s.cfg_scale, gen,
-                                      prefix=ids)
+                                      prefix=ids, keep=self.layout.codes_to_ids(keep), keep_bias=s.image_keep_bias)
             if spans is not None:
                 spans.append((block, None))
             stats.tokens_generated += len(block)
-            codes = image_block_codes(block, self.layout, config.size_token_unit)
+            codes = keep = image_block_codes(block, self.layout, config.size_token_unit)
             images.append(self._decode_image(codes))
             if codes_out is not None:
                 codes_out.append(codes)

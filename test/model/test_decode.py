@@ -268,6 +268,37 @@ def test_cfg_changes_scores_only_inside_images(model, masks):
     assert guided_scores(cond, uncond, 1.0) is cond
 
 
+def test_keep_prior_raises_the_kept_code_at_each_cell(model, masks):
+    """The persistence prior adds keep_bias to the score of the id `keep` holds at the cell being drawn, after
+    guidance: a huge bias draws the kept grid itself, bias 0 draws what no prior does (the same generator)."""
+    keep_codes = torch.arange(H * W).view(H, W) % LAY.n_image_codes
+    keep = LAY.codes_to_ids(keep_codes)
+    blocks = {}
+    for name, bias in (("none", None), ("zero", 0.0), ("huge", 1e4)):
+        cache, logits, _ = _context(model, 5)
+        tr = Trace.empty()
+        kwargs = {} if bias is None else {"keep": keep, "keep_bias": bias}
+        blocks[name], _ = generate_image(model, cache, logits, masks, H, W, 1, SampleSpec(1.0, 0), 3.0,
+                                         torch.Generator().manual_seed(1), trace=tr, **kwargs)
+        if name == "huge":
+            first = tr.scores[0]
+            assert int(first.argmax()) == int(keep[0, 0]) - tr.windows[0].start
+    assert blocks["zero"] == blocks["none"]
+    assert torch.equal(image_block_codes(blocks["huge"], LAY), keep_codes)
+    assert not torch.equal(image_block_codes(blocks["none"], LAY), keep_codes)
+    # a moderate bias moves the scores of the kept ids only, by exactly the bias
+    cache, logits, _ = _context(model, 5)
+    plain, biased = Trace.empty(), Trace.empty()
+    generate_image(model, cache, logits, masks, H, W, 1, GREEDY, 3.0, trace=plain)
+    cache, logits, _ = _context(model, 5)
+    generate_image(model, cache, logits, masks, H, W, 1, GREEDY, 3.0, trace=biased, keep=keep, keep_bias=2.0)
+    kept = int(keep[0, 0]) - biased.windows[0].start
+    diff = biased.scores[0] - plain.scores[0]
+    assert diff[kept] == pytest.approx(2.0) and int(diff.abs().gt(1e-6).sum()) == 1
+    with pytest.raises(ValueError, match="keep"):
+        ImageGrammar(masks, H, W, keep=keep[:, :2], keep_bias=1.0)
+
+
 def test_image_block_codes_rejects_malformed_blocks():
     good = [LAY.boi, LAY.size_token(1), LAY.size_token(2), LAY.image_code_ids[0], LAY.image_code_ids[1],
             LAY.img_newline, LAY.eoi]

@@ -593,6 +593,34 @@ def test_imagine_sliding_draws_every_frame_after_the_newest_frames_afresh():
     assert sliding.stream.stamps == [f.stamp_ns for f in frames]  # the live context as it was
 
 
+def test_image_keep_bias_keeps_the_newest_frames_codes():
+    """sampling.image_keep_bias: each imagined cell's score of the code the newest frame holds there is raised;
+    a huge bias imagines the last real frame's codes again, frame after frame; 0 (the default) imagines what
+    no prior does; a negative bias is refused."""
+    frames = make_frames(3, seed=11)
+    actions = np.cumsum(np.array([MOTION, MOTION]), axis=0)
+    for sliding in (False, True):
+        sampling = replace(TINY.sampling, imagine_frames=2, imagine_sliding=sliding)
+        wm = DoeWorldModel.random_init(TINY, seed=7)
+        wm.config = wm.config.with_changes(sampling=replace(sampling, image_keep_bias=1e4))
+        kept: list[torch.Tensor] = []
+        wm.imagine(frames, actions, codes_out=kept)
+        last = wm.stream.frames[-1].codes
+        assert all(torch.equal(c, last) for c in kept)
+        plain = DoeWorldModel.random_init(TINY, seed=7)
+        plain.config = plain.config.with_changes(sampling=sampling)
+        free: list[torch.Tensor] = []
+        plain.imagine(frames, actions, codes_out=free)
+        zero = DoeWorldModel.random_init(TINY, seed=7)
+        zero.config = zero.config.with_changes(sampling=replace(sampling, image_keep_bias=0.0))
+        same: list[torch.Tensor] = []
+        zero.imagine(frames, actions, codes_out=same)
+        assert all(torch.equal(a, b) for a, b in zip(free, same))
+        assert not all(torch.equal(c, last) for c in free)
+    with pytest.raises(ValueError, match="image_keep_bias"):
+        replace(TINY.sampling, image_keep_bias=-1.0)
+
+
 def test_answer_frames_answers_on_the_newest_frames_afresh():
     """sampling.answer_frames 1 on a 4-frame context answers as a model given only the newest frame and the
     same description does (BOS, the first-image prompt, positions from 0: the QA tasks' training layout); the
