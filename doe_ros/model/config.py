@@ -215,8 +215,9 @@ class DoeConfig:
             # PSNR 21.44 vs 21.02 dB (copy-last 21.62), SSIM 0.790 vs 0.770; +0.5 s the same frames
             # a persistence prior of 2.0 on each cell's code in the newest frame (image_keep_bias), chosen on
             # val-v1 as the bias whose frames change as much as the real ones at +1.5 s: +0.5 s PSNR 21.94 vs
-            # 21.37 dB, +1.5 s 21.50 vs 21.19 dB (MODEL.md "Persistence prior")
-            sampling=SamplingConfig(image_top_k=64, cfg_scale=2.0, plan_value_mean=True, plan_top_p=0.3,
+            # 21.37 dB, +1.5 s 21.50 vs 21.19 dB; with it guidance no longer helps (1.0: 21.99 / 21.55 dB, one
+            # branch), and 2.0 is the unguided teacher-forced likelihood optimum (MODEL.md "Persistence prior")
+            sampling=SamplingConfig(image_top_k=64, cfg_scale=1.0, plan_value_mean=True, plan_top_p=0.3,
                                     answer_temperature=0.0, action_temperature=0.0, imagine_frames=2,
                                     imagine_sliding=True, answer_frames=1, image_keep_bias=2.0),
         )
