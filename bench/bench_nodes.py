@@ -227,7 +227,7 @@ def model_call_means(before: dict, after: dict) -> dict:
 def run(model: Path, duration: float, warmup: float, rate: float, history: int, horizon: int,
         hw: tuple[int, int], frames: list[np.ndarray] | None = None, node_names: tuple[str, ...] = NODE_NAMES,
         plan_reasoning: bool = True, threads: int = 0, prefill_dtype: str = "auto", decode_weights: str = "auto",
-        fresh_frame_wait: float | None = None, draft_text: bool = True) -> dict:
+        fresh_frame_wait: float | None = None, draft_text: bool = True, draft_image: bool = True) -> dict:
     """The benchmark itself; returns the JSON report."""
     import rclpy
     from rclpy.context import Context
@@ -253,6 +253,7 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             Parameter("horizon", value=int(horizon)), Parameter("plan_reasoning", value=bool(plan_reasoning)),
             Parameter("num_threads", value=int(threads)), Parameter("prefill_dtype", value=prefill_dtype),
             Parameter("decode_weights", value=decode_weights), Parameter("text.draft", value=bool(draft_text)),
+            Parameter("image.draft", value=bool(draft_image)),
             *([] if fresh_frame_wait is None else [Parameter("fresh_frame_wait", value=float(fresh_frame_wait))])])
         load_s = time.monotonic() - t_load
         session = nodes[0].session
@@ -306,7 +307,8 @@ def run(model: Path, duration: float, warmup: float, rate: float, history: int, 
             # what `auto` chose on this CPU, in the parameters' names ('weights': the weights as loaded)
             "prefill_form": forms["prefill_dtype"], "decode_form": forms["decode_weights"],
             "fresh_frame_wait": nodes[0].get_parameter("fresh_frame_wait").value,
-            "draft_text": model.config.sampling.draft_text, "nodes": {},
+            "draft_text": model.config.sampling.draft_text, "draft_image": model.config.sampling.draft_image,
+            "nodes": {},
             "session": nodes[0].session.snapshot(),
             "model_calls": model_call_means(totals0, dict(model.totals)), "model_alone": alone,
         }
@@ -366,6 +368,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="fresh_frame_wait parameter (s; 0: always run on the frame that waited; default: the node's)")
     p.add_argument("--draft-text", choices=["true", "false"], default="true",
                    help="text.draft parameter (false: one pass per text token)")
+    p.add_argument("--draft-image", choices=["true", "false"], default="true",
+                   help="image.draft parameter (false: one pass per imagined code)")
     p.add_argument("--json", type=Path, help="write the report here")
     a = p.parse_args(argv)
     from doe_ros.resources import find_resource
@@ -384,7 +388,7 @@ def main(argv: list[str] | None = None) -> int:
         model = make_model(a.config, Path(tmp)) if a.config else (a.model or resolve_model_path(""))
         report = run(model, a.duration, a.warmup, a.rate, a.history, a.horizon, tuple(a.size), frames, names,
                      a.plan_reasoning == "true", a.threads, a.prefill_dtype, a.decode_weights,
-                     a.fresh_frame_wait, a.draft_text == "true")
+                     a.fresh_frame_wait, a.draft_text == "true", a.draft_image == "true")
     text = json.dumps(report, indent=2)
     print(text)
     if a.json:

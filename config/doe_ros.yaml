@@ -28,7 +28,8 @@
     # action.temperature / action.top_k (the action in words of a reasoned plan: planner, predictor),
     # image.temperature / image.top_k / image.cfg_scale / image.frames (predictor: the newest frames imagination
     # sees) / image.sliding (every imagined frame, not only the first, after the newest image.frames frames) /
-    # image.keep_bias (predictor: persistence prior on the newest frame's code at each cell, 0 = off),
+    # image.keep_bias (predictor: persistence prior on the newest frame's code at each cell, 0 = off) /
+    # image.draft (predictor, unguided: each cell's code drafted from the newest frame, the same frames),
     # plan.top_p (planner: the nucleus mass of each plan value's mean) / plan.draft (planner: waypoint 1 guessed
     # from the last plan, the same plan).
 

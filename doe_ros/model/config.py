@@ -82,6 +82,9 @@ class SamplingConfig:
     # persistence prior of imagined frames: each cell's score of the code the newest frame (real, then each
     # imagined one) holds there is raised by this much, after guidance (decode.ImageGrammar); 0: off
     image_keep_bias: float = 0.0
+    # unguided imagination (cfg_scale 1) drafts each cell's code from the newest frame and checks several a
+    # pass (decode.generate_image_drafted): the same frames, fewer passes
+    draft_image: bool = True
     # answers see only the newest `answer_frames` frames (then the frame's description and the question),
     # encoded afresh from BOS as the QA tasks' training examples hold them (0: the whole live context)
     answer_frames: int = 0

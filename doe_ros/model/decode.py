@@ -520,6 +520,58 @@ def generate_text_drafted(model, cache, logits, masks: VocabMasks, spec: SampleS
         cache.truncate(cache.length - (len(drafts) - kept))
 
 
+@torch.inference_mode()
+def generate_image_drafted(model, cache, masks: VocabMasks, h: int, w: int, unit: int, spec: SampleSpec,
+                           draft: torch.Tensor, generator: torch.Generator | None = None, prefix: Sequence[int] = (),
+                           keep_bias: float = 0.0, draft_tokens: int = DRAFT_TOKENS) -> tuple[list[int], torch.Tensor]:
+    """`generate_image` without guidance, each cell's code drafted from `draft` ((h, w) ids: the newest frame's,
+    which is also the persistence prior's `keep` grid when `keep_bias` > 0).
+
+    As `generate_text_drafted`: each pass feeds the last pick and up to `draft_tokens` drafted ids (codes from
+    `draft`, the row newlines and EOI exactly), and every code is picked from the pass's logits exactly as
+    `generate` picks it (the same scores, prior and `sample` call, in cell order), so the block is the one
+    plain decoding draws, up to the float rounding of a longer pass. SEP, the block's last id, is never
+    drafted: it is fed alone, and its pass returns the next-token logits over the whole vocabulary."""
+    grammar = ImageGrammar(masks, h, w, unit, keep=draft, keep_bias=keep_bias)
+    window = masks.window(masks.image_codes)
+    allowed = masks.image_codes[window.start:window.stop]
+    head = []  # BOI and the size tokens: forced
+    while isinstance(grammar.allowed(), int):
+        head.append(grammar.allowed())
+        grammar.advance(head[-1])
+    grid = draft.tolist()
+    full = head + [i for row in grid for i in row + [masks.layout.img_newline]] + [masks.layout.eoi]
+
+    def pick(row: torch.Tensor) -> int:
+        forced = grammar.allowed()
+        if isinstance(forced, int):  # a newline, EOI or SEP
+            return forced
+        return window.start + sample(grammar.keep_scores(row, window), allowed, spec, generator)
+
+    out = list(head)
+    tok = pick(feed(model, cache, list(prefix) + head, window))
+    while True:
+        grammar.advance(tok)
+        out.append(tok)
+        if grammar.done:
+            return out, feed(model, cache, [tok])
+        drafts = full[len(out):len(out) + draft_tokens]
+        if not drafts:  # EOI was the pick: SEP is forced, fed with it
+            out.append(grammar.allowed())
+            return out, feed(model, cache, [tok, out[-1]])
+        x = torch.tensor([[tok, *drafts]], dtype=torch.long, device=model.lm_head.weight.device)
+        rows = model(x, cache, vocab=window)[0]  # rows[j]: the image codes' logits after chunk token j
+        kept = 0
+        for j in range(len(drafts) + 1):
+            tok = pick(rows[j])
+            if j == len(drafts) or tok != drafts[j]:
+                break  # `tok` is the next id, not in the cache yet
+            grammar.advance(tok)
+            out.append(tok)
+            kept += 1
+        cache.truncate(cache.length - (len(drafts) - kept))
+
+
 def generate_image(model, cache, logits, masks: VocabMasks, h: int, w: int, unit: int, spec: SampleSpec,
                    cfg_scale: float = 1.0, generator: torch.Generator | None = None,
                    trace: Trace | None = None, prefix: Sequence[int] = (), keep: torch.Tensor | None = None,

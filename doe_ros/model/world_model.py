@@ -32,8 +32,8 @@ from doe_ros.errors import UserError
 from doe_ros.model.action import ActionTokenizer, init_bin_head, init_number_rows
 from doe_ros.model.checkpoint import is_hf_chameleon, load_config, load_transformer, save_transformer
 from doe_ros.model.config import DoeConfig
-from doe_ros.model.decode import (SampleSpec, VocabMasks, decode_plan, feed, generate_image, generate_text,
-                                  image_block_codes)
+from doe_ros.model.decode import (SampleSpec, VocabMasks, decode_plan, feed, generate_image, generate_image_drafted,
+                                  generate_text, image_block_codes)
 from doe_ros.model.frame import Frame
 from doe_ros.model.image import check_image, fit_image
 from doe_ros.model.kv_cache import KVCache
@@ -419,10 +419,15 @@ class DoeWorldModel:
                     ids = self._window_ids(spans[-n:]) + b.prompt_ids(b.draw_prompt(False))
                     cache = self._window_cache(len(ids) + frame_tokens, cache.dtype)
             stats.tokens_prompt += len(ids)
-            block, _ = generate_image(self.transformer, cache, None, self.masks, h_w[0], h_w[1],
-                                      config.size_token_unit,
-                                      SampleSpec(s.image_temperature, s.image_top_k), s.cfg_scale, gen,
-                                      prefix=ids, keep=self.layout.codes_to_ids(keep), keep_bias=s.image_keep_bias)
+            spec, keep_ids = SampleSpec(s.image_temperature, s.image_top_k), self.layout.codes_to_ids(keep)
+            if s.draft_image and s.cfg_scale == 1.0:
+                block, _ = generate_image_drafted(self.transformer, cache, self.masks, h_w[0], h_w[1],
+                                                  config.size_token_unit, spec, keep_ids, gen, prefix=ids,
+                                                  keep_bias=s.image_keep_bias)
+            else:
+                block, _ = generate_image(self.transformer, cache, None, self.masks, h_w[0], h_w[1],
+                                          config.size_token_unit, spec, s.cfg_scale, gen, prefix=ids, keep=keep_ids,
+                                          keep_bias=s.image_keep_bias)
             if spans is not None:
                 spans.append((block, None))
             stats.tokens_generated += len(block)

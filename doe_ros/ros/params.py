@@ -124,6 +124,8 @@ SAMPLING_FIELDS: dict[str, list[tuple[str, str, tuple[float, float] | None, str]
          "real or imagined, encoded afresh (off: it follows the first in its growing context)"),
         ("keep_bias", "image_keep_bias", (0.0, 20.0), "persistence prior: added to the score of the code the "
          "newest frame holds at each cell (0 = off)"),
+        ("draft", "draft_image", None, "without guidance (image.cfg_scale 1), draft each cell's code from the "
+         "newest frame and check several a pass (the same frames, fewer passes)"),
     ],
     "plan": [
         ("top_p", "plan_top_p", (0.0, 1.0), "probability mass of the bins whose mean decodes each plan value, where "

@@ -9,8 +9,8 @@ import torch
 from doe_ros.model.action import ActionTokenizer
 from doe_ros.model.config import DoeConfig
 from doe_ros.model.decode import (DRAFT_TOKENS, GREEDY, ImageGrammar, SampleSpec, TextGrammar, Trace, VocabMasks, decode_plan, feed,
-                                  generate, generate_image, generate_text, guided_scores, image_block_codes, lookup_draft,
-                                  nucleus_mean_id)
+                                  generate, generate_image, generate_image_drafted, generate_text, guided_scores,
+                                  image_block_codes, lookup_draft, nucleus_mean_id)
 from doe_ros.model.transformer import DoeTransformer, passes_in_this_thread
 
 CFG = DoeConfig.tiny()
@@ -297,6 +297,31 @@ def test_keep_prior_raises_the_kept_code_at_each_cell(model, masks):
     assert diff[kept] == pytest.approx(2.0) and int(diff.abs().gt(1e-6).sum()) == 1
     with pytest.raises(ValueError, match="keep"):
         ImageGrammar(masks, H, W, keep=keep[:, :2], keep_bias=1.0)
+
+
+@pytest.mark.parametrize("spec", [GREEDY, SampleSpec(1.0, 0), SampleSpec(0.5, 8)])
+def test_drafted_image_is_the_plain_image(model, masks, spec):
+    """Drafting each cell from a grid (unguided) draws the block plain decoding draws, with or without the
+    persistence prior, whether the drafts mostly hold (a prior of 30 on them) or mostly miss; the cache ends
+    the same and the next-token logits after SEP match; fewer passes when drafts hold."""
+    for seed, bias in ((0, 0.0), (1, 30.0), (2, 0.0)):
+        draft = LAY.codes_to_ids(torch.randint(0, LAY.n_image_codes, (H, W), generator=torch.Generator().manual_seed(seed)))
+        prompt = [LAY.text_start + 5, LAY.sep]
+        cache, _, ctx = _context(model, seed)
+        ref, ref_next = generate_image(model, cache, None, masks, H, W, 1, spec, 1.0,
+                                       torch.Generator().manual_seed(seed), prefix=prompt, keep=draft, keep_bias=bias)
+        cache2, _, _ = _context(model, seed)
+        before = passes_in_this_thread()
+        mine, next_logits = generate_image_drafted(model, cache2, masks, H, W, 1, spec, draft,
+                                                   torch.Generator().manual_seed(seed), prefix=prompt, keep_bias=bias)
+        passes = passes_in_this_thread() - before
+        assert mine == ref
+        _check_block(mine, H, W)
+        assert cache2.length == cache.length == len(ctx) + len(prompt) + len(ref)
+        torch.testing.assert_close(next_logits, ref_next, atol=1e-4, rtol=1e-4)
+        kept = int((image_block_codes(mine, LAY) == LAY.ids_to_codes(draft)).sum())
+        if bias:
+            assert kept > H * W // 2 and passes < H * W  # the drafts held: several cells a pass
 
 
 def test_image_block_codes_rejects_malformed_blocks():

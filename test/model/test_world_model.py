@@ -621,6 +621,23 @@ def test_image_keep_bias_keeps_the_newest_frames_codes():
         replace(TINY.sampling, image_keep_bias=-1.0)
 
 
+def test_draft_image_imagines_the_same_frames():
+    """sampling.draft_image (unguided imagination): each cell's code drafted from the newest frame and checked
+    several a pass gives the frames one pass per code gives, sliding or not."""
+    frames = make_frames(3, seed=12)
+    actions = np.cumsum(np.array([MOTION, MOTION, MOTION]), axis=0)
+    for sliding in (False, True):
+        got = {}
+        for draft in (False, True):
+            wm = DoeWorldModel.random_init(TINY, seed=8)
+            wm.config = wm.config.with_changes(sampling=replace(
+                TINY.sampling, cfg_scale=1.0, image_keep_bias=2.0, imagine_frames=2, imagine_sliding=sliding,
+                draft_image=draft))
+            got[draft] = []
+            wm.imagine(frames, actions, codes_out=got[draft])
+        assert all(torch.equal(a, b) for a, b in zip(got[False], got[True]))
+
+
 def test_answer_frames_answers_on_the_newest_frames_afresh():
     """sampling.answer_frames 1 on a 4-frame context answers as a model given only the newest frame and the
     same description does (BOS, the first-image prompt, positions from 0: the QA tasks' training layout); the
