@@ -504,20 +504,31 @@ def generate_text_drafted(model, cache, logits, masks: VocabMasks, spec: SampleS
         if grammar.done:
             return out, feed(model, cache, [tok])
         drafts = lookup_draft(out, references, min(draft_tokens, grammar.max_tokens - grammar.count))
-        x = torch.tensor([[tok, *drafts]], dtype=torch.long, device=model.lm_head.weight.device)
-        rows = model(x, cache)[0]  # rows[j]: logits of the id after chunk token j (every id: returned last)
-        kept = 0
-        for j in range(len(drafts) + 1):
-            tok = pick(rows[j])
-            if j == len(drafts) or tok != drafts[j]:
-                break  # `tok` is the next id, not in the cache yet
-            grammar.advance(tok)
-            out.append(tok)
-            kept += 1
-            if grammar.done:  # SEP came as a kept draft: it is in the cache, rows[kept] follows it
-                cache.truncate(cache.length - (len(drafts) - kept))
-                return out, rows[kept]
-        cache.truncate(cache.length - (len(drafts) - kept))
+        tok, row = _verify_drafts(model, cache, tok, drafts, pick, grammar, out)
+        if tok is None:  # SEP came as a kept draft: it is in the cache, `row` follows it
+            return out, row
+
+
+def _verify_drafts(model, cache, tok: int, drafts: list[int], pick, grammar: Grammar, out: list[int],
+                   vocab: range | None = None) -> tuple[int | None, torch.Tensor]:
+    """One drafted pass: feed the last pick `tok` and `drafts`; keep each draft while it equals the pick made
+    from the pass's logits (advancing `grammar`, appending to `out`), and truncate the rest from the cache.
+    Returns (the next pick, not in the cache yet, or None when the grammar ended on a kept draft; the logits
+    row after the last kept id, of the ids in `vocab` only when given)."""
+    x = torch.tensor([[tok, *drafts]], dtype=torch.long, device=model.lm_head.weight.device)
+    rows = model(x, cache, vocab=vocab)[0]  # rows[j]: logits of the id after chunk token j
+    kept = 0
+    for j in range(len(drafts) + 1):
+        tok = pick(rows[j])
+        if j == len(drafts) or tok != drafts[j]:
+            break
+        grammar.advance(tok)
+        out.append(tok)
+        kept += 1
+        if grammar.done:
+            break
+    cache.truncate(cache.length - (len(drafts) - kept))
+    return (None if grammar.done else tok), rows[kept]
 
 
 @torch.inference_mode()
@@ -559,17 +570,7 @@ def generate_image_drafted(model, cache, masks: VocabMasks, h: int, w: int, unit
         if not drafts:  # EOI was the pick: SEP is forced, fed with it
             out.append(grammar.allowed())
             return out, feed(model, cache, [tok, out[-1]])
-        x = torch.tensor([[tok, *drafts]], dtype=torch.long, device=model.lm_head.weight.device)
-        rows = model(x, cache, vocab=window)[0]  # rows[j]: the image codes' logits after chunk token j
-        kept = 0
-        for j in range(len(drafts) + 1):
-            tok = pick(rows[j])
-            if j == len(drafts) or tok != drafts[j]:
-                break  # `tok` is the next id, not in the cache yet
-            grammar.advance(tok)
-            out.append(tok)
-            kept += 1
-        cache.truncate(cache.length - (len(drafts) - kept))
+        tok, _ = _verify_drafts(model, cache, tok, drafts, pick, grammar, out, window)  # SEP is never a draft
 
 
 def generate_image(model, cache, logits, masks: VocabMasks, h: int, w: int, unit: int, spec: SampleSpec,
