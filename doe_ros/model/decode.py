@@ -542,7 +542,8 @@ def generate_image_drafted(model, cache, masks: VocabMasks, h: int, w: int, unit
     `draft`, the row newlines and EOI exactly), and every code is picked from the pass's logits exactly as
     `generate` picks it (the same scores, prior and `sample` call, in cell order), so the block is the one
     plain decoding draws, up to the float rounding of a longer pass. SEP, the block's last id, is never
-    drafted: it is fed alone, and its pass returns the next-token logits over the whole vocabulary."""
+    drafted: it is fed after the drafted passes, in one that returns the next-token logits over the whole
+    vocabulary."""
     grammar = ImageGrammar(masks, h, w, unit, keep=draft, keep_bias=keep_bias)
     window = masks.window(masks.image_codes)
     allowed = masks.image_codes[window.start:window.stop]
@@ -568,8 +569,10 @@ def generate_image_drafted(model, cache, masks: VocabMasks, h: int, w: int, unit
             return out, feed(model, cache, [tok])
         drafts = full[len(out):len(out) + draft_tokens]
         if not drafts:  # EOI was the pick: SEP is forced, fed with it
-            out.append(grammar.allowed())
-            return out, feed(model, cache, [tok, out[-1]])
+            sep = grammar.allowed()
+            grammar.advance(sep)
+            out.append(sep)
+            return out, feed(model, cache, [tok, sep])
         tok, _ = _verify_drafts(model, cache, tok, drafts, pick, grammar, out, window)  # SEP is never a draft
 
 
