@@ -127,6 +127,11 @@ class Grammar(ABC):
     def advance(self, token: int) -> None:
         """Record the emitted token."""
 
+    def prior_scores(self, scores: torch.Tensor, window: range) -> torch.Tensor:
+        """The next token's `scores` (of the ids in `window`, after guidance) with this grammar's prior on them;
+        the base has none and returns them as they are."""
+        return scores
+
 
 class TextGrammar(Grammar):
     """Text turn: text/number ids until SEP; SEP forced after `max_tokens` content tokens."""
@@ -153,7 +158,7 @@ class ImageGrammar(Grammar):
 
     `unit` is latent rows/columns per size-token step (Lumina's size tokens count 2x2-latent grids).
     `keep` ((h, w) image code ids, e.g. the previous frame's) with `keep_bias` > 0 is a persistence prior:
-    the score of the id `keep` holds at the cell being drawn is raised by `keep_bias` (`keep_scores`).
+    the score of the id `keep` holds at the cell being drawn is raised by `keep_bias` (`prior_scores`).
     """
 
     def __init__(self, masks: VocabMasks, h: int | None = None, w: int | None = None, unit: int = 1,
@@ -223,7 +228,7 @@ class ImageGrammar(Grammar):
             self.stage = 5
         self.done = self.stage == 5
 
-    def keep_scores(self, scores: torch.Tensor, window: range) -> torch.Tensor:
+    def prior_scores(self, scores: torch.Tensor, window: range) -> torch.Tensor:
         """`scores` (of the ids in `window`) with the persistence prior added at the current cell (a copy; the
         scores themselves when there is no prior or the next token is not an image code)."""
         if self.keep is None or not self.guided:
@@ -409,8 +414,7 @@ def generate(model: "DoeTransformer", cache: "KVCache", logits: torch.Tensor | N
             scores = logits
             if ulogits is not None and grammar.guided:
                 scores = guided_scores(logits.float(), ulogits.float(), cfg_scale)
-            if isinstance(grammar, ImageGrammar):
-                scores = grammar.keep_scores(scores, window)
+            scores = grammar.prior_scores(scores, window)
             if trace is not None:
                 trace.kinds.append(type(grammar).__name__)
                 trace.scores.append(scores.detach().float().cpu().clone())
@@ -533,32 +537,34 @@ def _verify_drafts(model, cache, tok: int, drafts: list[int], pick, grammar: Gra
 
 @torch.inference_mode()
 def generate_image_drafted(model, cache, masks: VocabMasks, h: int, w: int, unit: int, spec: SampleSpec,
-                           draft: torch.Tensor, generator: torch.Generator | None = None, prefix: Sequence[int] = (),
-                           keep_bias: float = 0.0, draft_tokens: int = DRAFT_TOKENS) -> tuple[list[int], torch.Tensor]:
-    """`generate_image` without guidance, each cell's code drafted from `draft` ((h, w) ids: the newest frame's,
-    which is also the persistence prior's `keep` grid when `keep_bias` > 0).
+                           draft: Sequence[int], generator: torch.Generator | None = None, prefix: Sequence[int] = (),
+                           keep: torch.Tensor | None = None, keep_bias: float = 0.0,
+                           draft_tokens: int = DRAFT_TOKENS) -> tuple[list[int], torch.Tensor]:
+    """`generate_image` without guidance (and with its persistence prior `keep` / `keep_bias`), each id drafted
+    from `draft`, an h x w image block `BOI .. EOI` (the newest frame's, `SequenceBuilder.image_block_ids`).
 
-    As `generate_text_drafted`: each pass feeds the last pick and up to `draft_tokens` drafted ids (codes from
-    `draft`, the row newlines and EOI exactly), and every code is picked from the pass's logits exactly as
+    As `generate_text_drafted`: each pass feeds the last pick and up to `draft_tokens` ids of `draft` that
+    follow it (its codes, newlines and EOI), and every code is picked from the pass's logits exactly as
     `generate` picks it (the same scores, prior and `sample` call, in cell order), so the block is the one
     plain decoding draws, up to the float rounding of a longer pass. SEP, the block's last id, is never
     drafted: it is fed after the drafted passes, in one that returns the next-token logits over the whole
     vocabulary."""
-    grammar = ImageGrammar(masks, h, w, unit, keep=draft, keep_bias=keep_bias)
+    grammar = ImageGrammar(masks, h, w, unit, keep=keep, keep_bias=keep_bias)
     window = masks.window(masks.image_codes)
     allowed = masks.image_codes[window.start:window.stop]
     head = []  # BOI and the size tokens: forced
     while isinstance(grammar.allowed(), int):
         head.append(grammar.allowed())
         grammar.advance(head[-1])
-    grid = draft.tolist()
-    full = head + [i for row in grid for i in row + [masks.layout.img_newline]] + [masks.layout.eoi]
+    draft = list(draft)
+    if draft[:len(head)] != head or len(draft) != len(head) + h * (w + 1) + 1:
+        raise ValueError(f"draft: expected an image block BOI .. EOI of {h}x{w} codes")
 
     def pick(row: torch.Tensor) -> int:
         forced = grammar.allowed()
         if isinstance(forced, int):  # a newline, EOI or SEP
             return forced
-        return window.start + sample(grammar.keep_scores(row, window), allowed, spec, generator)
+        return window.start + sample(grammar.prior_scores(row, window), allowed, spec, generator)
 
     out = list(head)
     tok = pick(feed(model, cache, list(prefix) + head, window))
@@ -567,7 +573,7 @@ def generate_image_drafted(model, cache, masks: VocabMasks, h: int, w: int, unit
         out.append(tok)
         if grammar.done:
             return out, feed(model, cache, [tok])
-        drafts = full[len(out):len(out) + draft_tokens]
+        drafts = draft[len(out):len(out) + draft_tokens]
         if not drafts:  # EOI was the pick: SEP is forced, fed with it
             sep = grammar.allowed()
             grammar.advance(sep)

@@ -422,8 +422,8 @@ class DoeWorldModel:
             spec, keep_ids = SampleSpec(s.image_temperature, s.image_top_k), self.layout.codes_to_ids(keep)
             if s.draft_image and s.cfg_scale == 1.0:
                 block, _ = generate_image_drafted(self.transformer, cache, self.masks, h_w[0], h_w[1],
-                                                  config.size_token_unit, spec, keep_ids, gen, prefix=ids,
-                                                  keep_bias=s.image_keep_bias)
+                                                  config.size_token_unit, spec, b.image_block_ids(keep), gen,
+                                                  prefix=ids, keep=keep_ids, keep_bias=s.image_keep_bias)
             else:
                 block, _ = generate_image(self.transformer, cache, None, self.masks, h_w[0], h_w[1],
                                           config.size_token_unit, spec, s.cfg_scale, gen, prefix=ids, keep=keep_ids,

@@ -311,9 +311,12 @@ def test_drafted_image_is_the_plain_image(model, masks, spec):
         ref, ref_next = generate_image(model, cache, None, masks, H, W, 1, spec, 1.0,
                                        torch.Generator().manual_seed(seed), prefix=prompt, keep=draft, keep_bias=bias)
         cache2, _, _ = _context(model, seed)
+        block = [LAY.boi, LAY.size_token(H), LAY.size_token(W),
+                 *torch.cat([draft, torch.full((H, 1), LAY.img_newline)], 1).flatten().tolist(), LAY.eoi]
         before = passes_in_this_thread()
-        mine, next_logits = generate_image_drafted(model, cache2, masks, H, W, 1, spec, draft,
-                                                   torch.Generator().manual_seed(seed), prefix=prompt, keep_bias=bias)
+        mine, next_logits = generate_image_drafted(model, cache2, masks, H, W, 1, spec, block,
+                                                   torch.Generator().manual_seed(seed), prefix=prompt, keep=draft,
+                                                   keep_bias=bias)
         passes = passes_in_this_thread() - before
         assert mine == ref
         _check_block(mine, H, W)
@@ -322,6 +325,8 @@ def test_drafted_image_is_the_plain_image(model, masks, spec):
         kept = int((image_block_codes(mine, LAY) == LAY.ids_to_codes(draft)).sum())
         if bias:
             assert kept > H * W // 2 and passes < H * W  # the drafts held: several cells a pass
+    with pytest.raises(ValueError, match="draft"):  # a block of another size
+        generate_image_drafted(model, _context(model, 0)[0], masks, H, W, 1, spec, block[:-2] + [LAY.eoi])
 
 
 def test_image_block_codes_rejects_malformed_blocks():
