@@ -28,7 +28,7 @@ from doe_ros.model.image import fit_image
 from doe_ros.model.sequence import SeqFrame, SequenceBuilder, TokenSequence, collate
 from doe_ros.model.text import TextTokenizer
 from doe_ros.model.vq import VQGAN
-from doe_ros.train.distributed import DistEnv, barrier
+from doe_ros.train.distributed import DistEnv, wait_for_main
 
 log = logging.getLogger("doe_ros.train")
 
@@ -153,7 +153,7 @@ def cache_codes(ds: ShardDataset, vq: VQGAN, width: int, height: int, env: DistE
         np.save(tmp, codes)
         os.replace(tmp, path)  # atomic: another run never reads a half-written cache
         log.info("cached %d frames' VQ codes %s in %s", len(codes), codes.shape[1:], path)
-    barrier(env)
+    wait_for_main(env)
     codes = np.load(path)
     if len(codes) != len(ds):
         raise UserError(f"code cache {path} has {len(codes)} frames, the shards {len(ds)}; delete it to rebuild")

@@ -14,7 +14,7 @@ from __future__ import annotations
 import datetime
 import logging
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -23,7 +23,11 @@ import torch.distributed as dist
 from doe_ros.errors import UserError
 
 log = logging.getLogger("doe_ros.train")
-TIMEOUT = datetime.timedelta(minutes=30)  # first steps on CPU include tokenizing; don't let gloo give up
+TIMEOUT = datetime.timedelta(minutes=30)  # a collective of the training loop that waits longer is a hung rank
+# Work rank 0 does alone while the others wait (generating episodes, tokenizing every frame) grows with the data:
+# 1200 episodes took 31 min on 2 Zen 2 cores, and the waiting rank's barrier gave up at TIMEOUT. Those waits
+# (`wait_for_main`) go through a gloo group of their own with this bound instead.
+WAIT_TIMEOUT = datetime.timedelta(days=7)
 
 
 @dataclass(frozen=True)
@@ -34,6 +38,7 @@ class DistEnv:
     world_size: int = 1
     local_rank: int = 0
     device: torch.device = torch.device("cpu")
+    wait_group: object = field(default=None, compare=False, repr=False)  # gloo group of `wait_for_main`
 
     @property
     def is_main(self) -> bool:
@@ -57,8 +62,9 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def init_distributed(device: str = "auto") -> DistEnv:
-    """Join the torchrun job described by the environment (or run alone); returns this process's DistEnv."""
+def init_distributed(device: str = "auto", timeout: datetime.timedelta = TIMEOUT) -> DistEnv:
+    """Join the torchrun job described by the environment (or run alone); returns this process's DistEnv.
+    `timeout` bounds every collective but the waits of `wait_for_main`."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local = int(os.environ.get("LOCAL_RANK", "0"))
@@ -66,11 +72,14 @@ def init_distributed(device: str = "auto") -> DistEnv:
     if dev.type == "cuda":
         dev = torch.device("cuda", local if world > 1 else (dev.index or 0))
         torch.cuda.set_device(dev)
-    if world > 1 and not dist.is_initialized():
+    wait_group = None
+    if world > 1:
         backend = "nccl" if dev.type == "cuda" else "gloo"
-        dist.init_process_group(backend=backend, timeout=TIMEOUT)
-        log.info("rank %d/%d joined (%s, %s)", rank, world, backend, dev)
-    return DistEnv(rank=rank, world_size=world, local_rank=local, device=dev)
+        if not dist.is_initialized():
+            dist.init_process_group(backend=backend, timeout=timeout)
+            log.info("rank %d/%d joined (%s, %s)", rank, world, backend, dev)
+        wait_group = dist.new_group(backend="gloo", timeout=WAIT_TIMEOUT)
+    return DistEnv(rank=rank, world_size=world, local_rank=local, device=dev, wait_group=wait_group)
 
 
 def shutdown(finished: bool = False) -> None:
@@ -89,6 +98,13 @@ def barrier(env: DistEnv) -> None:
     """Wait for every rank (no-op alone)."""
     if env.distributed:
         dist.barrier()
+
+
+def wait_for_main(env: DistEnv) -> None:
+    """Wait for every rank after work rank 0 did alone (data generation, tokenizing, saving a model), bounded by
+    WAIT_TIMEOUT instead of the collective timeout: that work takes as long as the data makes it (no-op alone)."""
+    if env.distributed:
+        dist.barrier(group=env.wait_group)
 
 
 def broadcast_object(env: DistEnv, obj):

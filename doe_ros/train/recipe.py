@@ -31,7 +31,7 @@ import torch
 from doe_ros.data.splits import HELDOUT_SPLIT, SCENARIOS
 from doe_ros.errors import UserError, check_known
 from doe_ros.model.world_model import DoeWorldModel
-from doe_ros.train.distributed import DistEnv, barrier, init_distributed
+from doe_ros.train.distributed import DistEnv, barrier, init_distributed, wait_for_main
 from doe_ros.train.data import DataConfig, TaskMix
 from doe_ros.train.lm_train import LATEST_FILE, LMTrainConfig, train_lm
 from doe_ros.train.optim import OptimConfig
@@ -192,7 +192,7 @@ def _finetune(work: Path, stage1: Path, cfg: RecipeConfig, eval_data: Path | Non
         _generate(data_dir, cfg, "train", cfg.finetune_episodes, cfg.finetune_seed)
         if resume is None:
             _save_fp16(stage1, init)  # the stage-1 model as it would ship; `train lm --init` of that folder
-    barrier(env)
+    wait_for_main(env)
     return train_lm(cfg.finetune, data_dir, run_dir, resume=resume, init=None if resume else init,
                     eval_data=eval_data, env=env)
 
@@ -209,7 +209,7 @@ def run_recipe(out: str | Path, cfg: RecipeConfig, env: DistEnv | None = None) -
         _generate(train_dir, cfg, "train", cfg.train_episodes, cfg.train_seed)
         if cfg.heldout_episodes > 0:
             _generate(heldout_dir, cfg, "heldout", cfg.heldout_episodes, HELDOUT_SPLIT.first_seed)
-    barrier(env)
+    wait_for_main(env)
     vq_dir = work / "vq"
     if _vq_done(vq_dir, cfg.vq):
         log.info("recipe: reusing the trained VQ in %s", vq_dir)
@@ -229,6 +229,6 @@ def run_recipe(out: str | Path, cfg: RecipeConfig, env: DistEnv | None = None) -
         if card is not None:  # the model card documents the recipe; re-measure with its eval commands
             (target / CARD_FILE).write_text(card, encoding="utf-8")
         log.info("recipe: the built-in model is in %s", target)
-    barrier(env)
+    wait_for_main(env)
     return target
 

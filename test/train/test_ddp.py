@@ -96,3 +96,33 @@ def test_torchrun_trains_the_vq_tokenizer_on_two_ranks(shards, tmp_path):
     rows = list(csv.DictReader((out / "vq_log.csv").open()))
     assert rows[-1]["step"] == "2" and np.isfinite(float(rows[-1]["psnr"]))  # logged at the last step
     assert vq.cfg.n_embed == 64
+
+
+# Rank 0 works alone for 3x the collective timeout while rank 1 waits, as in the recipe's data generation.
+SOLO_WORK = """
+import datetime, sys, time
+from doe_ros.train import distributed as d
+env = d.init_distributed("cpu", timeout=datetime.timedelta(seconds=2))
+if env.is_main:
+    time.sleep(6)
+(d.wait_for_main if sys.argv[1] == "wait_for_main" else d.barrier)(env)
+d.barrier(env)  # the ordinary collectives still work afterwards
+print(f"rank {env.rank} through", flush=True)
+d.shutdown(finished=True)
+"""
+
+
+@pytest.mark.parametrize("wait", ["wait_for_main", "barrier"])
+def test_ranks_wait_for_rank0_solo_work_beyond_the_collective_timeout(wait, tmp_path):
+    script = tmp_path / "solo.py"
+    script.write_text(SOLO_WORK)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(_free_port()), str(script), wait]
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    if wait == "wait_for_main":
+        assert proc.returncode == 0, proc.stderr[-4000:]
+        assert "rank 0 through" in proc.stdout and "rank 1 through" in proc.stdout
+    else:  # a plain barrier gives up at the collective timeout: the failure wait_for_main exists for
+        assert proc.returncode != 0 and "rank 1 through" not in proc.stdout
+        assert "Timed out waiting 2000ms" in proc.stderr, proc.stderr[-4000:]
