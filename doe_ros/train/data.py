@@ -145,9 +145,15 @@ def cache_codes(ds: ShardDataset, vq: VQGAN, width: int, height: int, env: DistE
     if env.is_main and not path.is_file():
         vq = vq.to(device).eval()
         chunks = []
-        for start in tqdm(range(0, len(ds), batch), desc=f"tokenize {ds.root.name}", unit="batch"):
-            idx = np.arange(start, min(start + batch, len(ds)))
-            chunks.append(vq.encode(torch.from_numpy(fitted_images(ds, idx, width, height))).cpu().numpy())
+        # the other ranks wait idle meanwhile (torchrun gives each rank 1 thread): use every core of the machine
+        threads = torch.get_num_threads()
+        torch.set_num_threads(max(threads, len(os.sched_getaffinity(0))))
+        try:
+            for start in tqdm(range(0, len(ds), batch), desc=f"tokenize {ds.root.name}", unit="batch"):
+                idx = np.arange(start, min(start + batch, len(ds)))
+                chunks.append(vq.encode(torch.from_numpy(fitted_images(ds, idx, width, height))).cpu().numpy())
+        finally:
+            torch.set_num_threads(threads)
         codes = np.concatenate(chunks).astype(np.int16)
         tmp = path.with_suffix(f".tmp{os.getpid()}.npy")
         np.save(tmp, codes)
