@@ -147,7 +147,8 @@ def cache_codes(ds: ShardDataset, vq: VQGAN, width: int, height: int, env: DistE
         chunks = []
         # the other ranks wait idle meanwhile (torchrun gives each rank 1 thread): use every core of the machine
         threads = torch.get_num_threads()
-        torch.set_num_threads(max(threads, len(os.sched_getaffinity(0))))
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        torch.set_num_threads(max(threads, cores))
         try:
             for start in tqdm(range(0, len(ds), batch), desc=f"tokenize {ds.root.name}", unit="batch"):
                 idx = np.arange(start, min(start + batch, len(ds)))

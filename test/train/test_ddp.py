@@ -98,13 +98,25 @@ def test_torchrun_trains_the_vq_tokenizer_on_two_ranks(shards, tmp_path):
     assert vq.cfg.n_embed == 64
 
 
-# Rank 0 works alone for 3x the collective timeout while rank 1 waits, as in the recipe's data generation.
+# Rank 0 works alone until rank 1 has waited 3x the collective timeout, as in the recipe's data generation.
 SOLO_WORK = """
 import datetime, sys, time
+from pathlib import Path
 from doe_ros.train import distributed as d
-env = d.init_distributed("cpu", timeout=datetime.timedelta(seconds=2))
+TIMEOUT_S = 2.0
+env = d.init_distributed("cpu", timeout=datetime.timedelta(seconds=TIMEOUT_S))
+started = Path(sys.argv[2])
 if env.is_main:
-    time.sleep(6)
+    deadline = time.monotonic() + 60
+    while not started.is_file() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    entered = float(started.read_text())  # when rank 1 began to wait (wall clock: another process's)
+    while time.time() < entered + 3 * TIMEOUT_S:
+        time.sleep(0.05)
+else:
+    tmp = started.with_suffix(".tmp")
+    tmp.write_text(repr(time.time()))
+    tmp.replace(started)
 (d.wait_for_main if sys.argv[1] == "wait_for_main" else d.barrier)(env)
 d.barrier(env)  # the ordinary collectives still work afterwards
 print(f"rank {env.rank} through", flush=True)
@@ -117,7 +129,7 @@ def test_ranks_wait_for_rank0_solo_work_beyond_the_collective_timeout(wait, tmp_
     script = tmp_path / "solo.py"
     script.write_text(SOLO_WORK)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(_free_port()), str(script), wait]
+           "--master_port", str(_free_port()), str(script), wait, str(tmp_path / "started")]
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO))
     proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
     if wait == "wait_for_main":
